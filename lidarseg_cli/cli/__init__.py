@@ -1,0 +1,1 @@
+"""The ``lidarseg`` command line: one module per subcommand."""

@@ -1,0 +1,1 @@
+"""Run configuration: the pydantic schema of presets and the preset loader."""

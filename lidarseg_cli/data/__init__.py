@@ -1,0 +1,1 @@
+"""Batches of point clouds and the loaders that produce them."""
