@@ -32,6 +32,9 @@ class LidarsegError(Exception):
         self.message = message
         self.hint = hint
 
+    def __str__(self) -> str:
+        return self.one_line()
+
     def one_line(self) -> str:
         """The message and its fix on one line, as printed by the CLI."""
         text = " ".join(self.message.split())

@@ -99,7 +99,10 @@ def main(argv: list[str] | None = None) -> int:
         return int(getattr(exc, "exit_code", ExitCode.USAGE))
     except BrokenPipeError:
         return ExitCode.OK
-    return result if isinstance(result, int) else ExitCode.OK
+    code = result if isinstance(result, int) else ExitCode.OK
+    if code == ExitCode.INTERRUPTED:  # typer turns Ctrl-C into exit code 130 without a word
+        _fail("interrupted")
+    return code
 
 
 def run() -> None:

@@ -11,8 +11,9 @@ from lidarseg_cli.cli.output import emit_json, stdout
 from lidarseg_cli.errors import PluginError
 from lidarseg_cli.plugins import GROUPS, PluginRegistry, iter_groups, strict_mode
 
-app = typer.Typer(help="List the installed plugins (models, backends, augmentations, datasets, presets).",
-                  no_args_is_help=True)
+app = typer.Typer(
+    help="List the installed plugins (models, backends, augmentations, datasets, presets).", no_args_is_help=True
+)
 
 STATUS_STYLE = {"ok": "green", "installed": "cyan", "failed": "red", "incompatible": "red", "shadowed": "yellow"}
 
@@ -27,7 +28,9 @@ def list_plugins(
         bool,
         typer.Option("--check", help="Import every plugin to verify it loads (slower; imports torch)."),
     ] = False,
-    as_json: Annotated[bool, typer.Option("--json", help="Print one JSON document (schema lidarseg.plugins/1).")] = False,
+    as_json: Annotated[
+        bool, typer.Option("--json", help="Print one JSON document (schema lidarseg.plugins/1).")
+    ] = False,
 ) -> None:
     """List plugins with name, group, distribution, version and status.
 

@@ -22,15 +22,21 @@ SetOption = Annotated[
 
 @app.command("list")
 def list_cmd(
-    as_json: Annotated[bool, typer.Option("--json", help="Print one JSON document (schema lidarseg.presets/1).")] = False,
+    as_json: Annotated[
+        bool, typer.Option("--json", help="Print one JSON document (schema lidarseg.presets/1).")
+    ] = False,
 ) -> None:
     """List every preset: built-in ones and those contributed by plugins."""
     presets = list_presets()
     if as_json:
         emit_json(
             "lidarseg.presets/1",
-            {"presets": [{"name": p.name, "source": p.source, "location": p.location,
-                          "description": p.description} for p in presets]},
+            {
+                "presets": [
+                    {"name": p.name, "source": p.source, "location": p.location, "description": p.description}
+                    for p in presets
+                ]
+            },
         )
         return
     table = Table(title="lidarseg presets")
@@ -48,14 +54,24 @@ def show_cmd(
         bool, typer.Option("--resolved", help="Show the complete validated config and the source of each value.")
     ] = False,
     overrides: SetOption = None,
-    as_json: Annotated[bool, typer.Option("--json", help="Print one JSON document (schema lidarseg.preset/1).")] = False,
+    as_json: Annotated[
+        bool, typer.Option("--json", help="Print one JSON document (schema lidarseg.preset/1).")
+    ] = False,
 ) -> None:
     """Show a preset as written, or --resolved: every value after defaults and overrides, with its source."""
     if not resolved and not overrides:
         info, table = load_preset(name)
         if as_json:
-            emit_json("lidarseg.preset/1", {"name": info.name, "source": info.source, "location": info.location,
-                                            "resolved": False, "preset": table})
+            emit_json(
+                "lidarseg.preset/1",
+                {
+                    "name": info.name,
+                    "source": info.source,
+                    "location": info.location,
+                    "resolved": False,
+                    "preset": table,
+                },
+            )
         else:
             text = Path(info.location).read_text(encoding="utf-8")
             stdout().print(Syntax(text, "toml", theme="ansi_dark", background_color="default"))
@@ -63,8 +79,10 @@ def show_cmd(
     result = resolve(name, overrides or [])
     config = result.config.model_dump(mode="json")
     if as_json:
-        emit_json("lidarseg.preset/1", {"name": result.preset, "resolved": True, "config": config,
-                                        "provenance": result.provenance})
+        emit_json(
+            "lidarseg.preset/1",
+            {"name": result.preset, "resolved": True, "config": config, "provenance": result.provenance},
+        )
         return
     table = Table(title=f"preset {result.preset} (resolved)")
     table.add_column("key")
@@ -75,4 +93,3 @@ def show_cmd(
         style = {"default": "dim", "override": "bold yellow"}.get(source, "green")
         table.add_row(key, repr(value), f"[{style}]{source}[/]")
     stdout().print(table)
-

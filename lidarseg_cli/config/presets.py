@@ -8,13 +8,13 @@ given as a path to a TOML file.
 
 from __future__ import annotations
 
-import tomllib
 from dataclasses import dataclass
 from importlib import resources
 from importlib.resources.abc import Traversable
 from pathlib import Path
 from typing import Any
 
+import tomllib
 from pydantic import ValidationError
 
 from lidarseg_cli.config.schema import RunConfig
