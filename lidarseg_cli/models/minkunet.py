@@ -1,0 +1,505 @@
+"""MinkUNet: a sparse 3D residual U-Net on voxels (the six variants of the report, timm style).
+
+Shape (SPEC §2): voxelize → stem (two 3³ conv-BN-ReLU, 4 → base → base) → 4 encoder stages (k=2/s=2
+conv-BN-ReLU keeping channels, then residual blocks) → 4 decoder stages (k=2/s=2 transposed
+conv-BN-ReLU, concat the encoder skip of the same stride, residual blocks) → ``Linear`` head →
+voxel logits back-projected to every original point.
+
+Where parameters sit (this is what makes the counts exact): no convolution has a bias, every
+convolution is followed by a ``BatchNorm`` with affine weight and bias, and the only bias-carrying
+layer is the head ``Linear(C_last, num_classes)``. A block's shortcut is a 1×1 conv + BN exactly
+when its input and output channels differ (the first block of every stage).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any, ClassVar
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from lidarseg_cli.backends import nn as snn
+from lidarseg_cli.backends.base import SparseBackend, SparseTensor
+from lidarseg_cli.backends.points import Voxelization, voxelize
+from lidarseg_cli.data.batch import IGNORE_INDEX, PointBatch
+from lidarseg_cli.errors import ConfigError, DataError
+from lidarseg_cli.models.api import ModelFamily
+
+__all__ = [
+    "BasicBlock",
+    "Bottleneck",
+    "MinkUNet",
+    "MinkUNetBackbone",
+    "MinkUNetConfig",
+    "family",
+    "minkunet18_w16",
+    "minkunet18_w20",
+    "minkunet18_w32",
+    "minkunet34_w32",
+    "minkunet50_w32",
+    "minkunet101_w32",
+]
+
+
+# --------------------------------------------------------------------------------------------------
+# Layers and blocks
+
+
+class ConvBNReLU(nn.Module):
+    """Sparse conv (no bias) → BN → ReLU; with ``k=2, s=2`` it is a down- or (transposed) upsampler."""
+
+    def __init__(
+        self,
+        in_channels: int,
+        out_channels: int,
+        kernel_size: int = 3,
+        stride: int = 1,
+        transposed: bool = False,
+    ) -> None:
+        super().__init__()
+        self.conv = snn.Conv3d(in_channels, out_channels, kernel_size, stride, transposed=transposed)
+        self.bn = snn.BatchNorm(out_channels)
+        self.act = snn.ReLU(inplace=True)
+
+    def forward(self, x: SparseTensor) -> SparseTensor:
+        return self.act(self.bn(self.conv(x)))
+
+
+class Projection(nn.Module):
+    """The 1×1 conv + BN shortcut of a block whose channel count changes."""
+
+    def __init__(self, in_channels: int, out_channels: int) -> None:
+        super().__init__()
+        self.conv = snn.Conv3d(in_channels, out_channels, kernel_size=1)
+        self.bn = snn.BatchNorm(out_channels)
+
+    def forward(self, x: SparseTensor) -> SparseTensor:
+        return self.bn(self.conv(x))
+
+
+def _shortcut(in_channels: int, out_channels: int) -> Projection | None:
+    return Projection(in_channels, out_channels) if in_channels != out_channels else None
+
+
+def _residual(out: SparseTensor, identity: SparseTensor) -> SparseTensor:
+    return out.replace(F.relu(out.feats + identity.feats))
+
+
+class BasicBlock(nn.Module):
+    """3³ conv-BN-ReLU → 3³ conv-BN, plus the (projected) input, then ReLU; output ``planes``."""
+
+    expansion: ClassVar[int] = 1
+
+    def __init__(self, in_channels: int, planes: int) -> None:
+        super().__init__()
+        self.conv1 = snn.Conv3d(in_channels, planes, 3)
+        self.bn1 = snn.BatchNorm(planes)
+        self.act = snn.ReLU(inplace=True)
+        self.conv2 = snn.Conv3d(planes, planes, 3)
+        self.bn2 = snn.BatchNorm(planes)
+        self.shortcut = _shortcut(in_channels, planes)
+
+    def forward(self, x: SparseTensor) -> SparseTensor:
+        out = self.act(self.bn1(self.conv1(x)))
+        out = self.bn2(self.conv2(out))
+        return _residual(out, x if self.shortcut is None else self.shortcut(x))
+
+
+class Bottleneck(nn.Module):
+    """1×1 conv-BN-ReLU → 3³ conv-BN-ReLU → 1×1 conv-BN (×4 channels), plus shortcut, then ReLU."""
+
+    expansion: ClassVar[int] = 4
+
+    def __init__(self, in_channels: int, planes: int) -> None:
+        super().__init__()
+        out_channels = planes * self.expansion
+        self.conv1 = snn.Conv3d(in_channels, planes, 1)
+        self.bn1 = snn.BatchNorm(planes)
+        self.conv2 = snn.Conv3d(planes, planes, 3)
+        self.bn2 = snn.BatchNorm(planes)
+        self.conv3 = snn.Conv3d(planes, out_channels, 1)
+        self.bn3 = snn.BatchNorm(out_channels)
+        self.act = snn.ReLU(inplace=True)
+        self.shortcut = _shortcut(in_channels, out_channels)
+
+    def forward(self, x: SparseTensor) -> SparseTensor:
+        out = self.act(self.bn1(self.conv1(x)))
+        out = self.act(self.bn2(self.conv2(out)))
+        out = self.bn3(self.conv3(out))
+        return _residual(out, x if self.shortcut is None else self.shortcut(x))
+
+
+Block = type[BasicBlock] | type[Bottleneck]
+_BLOCKS: dict[str, Block] = {"basic": BasicBlock, "bottleneck": Bottleneck}
+
+
+def _blocks(block: Block, in_channels: int, planes: int, n: int) -> nn.Sequential:
+    layers: list[nn.Module] = []
+    for _ in range(n):
+        layers.append(block(in_channels, planes))
+        in_channels = planes * block.expansion
+    return nn.Sequential(*layers)
+
+
+class EncoderStage(nn.Module):
+    """Halve the resolution (k=2, s=2, channels kept), then residual blocks."""
+
+    def __init__(self, block: Block, in_channels: int, planes: int, n: int) -> None:
+        super().__init__()
+        self.down = ConvBNReLU(in_channels, in_channels, kernel_size=2, stride=2)
+        self.blocks = _blocks(block, in_channels, planes, n)
+
+    def forward(self, x: SparseTensor) -> SparseTensor:
+        return self.blocks(self.down(x))
+
+
+class DecoderStage(nn.Module):
+    """Double the resolution (transposed k=2, s=2), concat the encoder skip, then residual blocks."""
+
+    def __init__(
+        self,
+        block: Block,
+        in_channels: int,
+        skip_channels: int,
+        planes: int,
+        n: int,
+    ) -> None:
+        super().__init__()
+        self.up = ConvBNReLU(in_channels, planes, kernel_size=2, stride=2, transposed=True)
+        self.blocks = _blocks(block, planes + skip_channels, planes, n)
+
+    def forward(self, x: SparseTensor, skip: SparseTensor) -> SparseTensor:
+        return self.blocks(snn.cat([self.up(x), skip]))
+
+
+# --------------------------------------------------------------------------------------------------
+# Backbone
+
+
+@dataclass(frozen=True)
+class MinkUNetConfig:
+    """Architecture of one variant: block type, stem width, per-stage planes and block counts."""
+
+    block: str
+    base: int
+    encoder_channels: tuple[int, int, int, int]
+    decoder_channels: tuple[int, int, int, int]
+    encoder_blocks: tuple[int, int, int, int]
+    decoder_blocks: tuple[int, int, int, int] = (2, 2, 2, 2)
+    in_channels: int = 4
+
+    @property
+    def out_channels(self) -> int:
+        """Channels of the last decoder stage, the head's input."""
+        return self.decoder_channels[-1] * _BLOCKS[self.block].expansion
+
+
+class MinkUNetBackbone(nn.Module):
+    """Stem, 4 encoder stages (strides 2..16) and 4 decoder stages back to stride 1."""
+
+    def __init__(self, config: MinkUNetConfig) -> None:
+        super().__init__()
+        block = _BLOCKS[config.block]
+        self.config = config
+        self.stem = nn.Sequential(
+            ConvBNReLU(config.in_channels, config.base), ConvBNReLU(config.base, config.base)
+        )
+        skips = [config.base]
+        channels = config.base
+        encoder = []
+        for planes, n in zip(config.encoder_channels, config.encoder_blocks, strict=True):
+            encoder.append(EncoderStage(block, channels, planes, n))
+            channels = planes * block.expansion
+            skips.append(channels)
+        self.encoder = nn.ModuleList(encoder)
+        decoder = []
+        for i, (planes, n) in enumerate(zip(config.decoder_channels, config.decoder_blocks, strict=True)):
+            decoder.append(DecoderStage(block, channels, skips[-2 - i], planes, n))
+            channels = planes * block.expansion
+        self.decoder = nn.ModuleList(decoder)
+        self.out_channels = channels
+
+    def forward(self, x: SparseTensor) -> SparseTensor:
+        x = self.stem(x)
+        skips = [x]
+        for stage in self.encoder:
+            x = stage(x)
+            skips.append(x)
+        skips.pop()  # the stride-16 output is the decoder's input, not a skip
+        for stage in self.decoder:
+            x = stage(x, skips.pop())
+        return x
+
+
+# --------------------------------------------------------------------------------------------------
+# Training voxel cap
+
+
+def _cap_voxels(voxels: Voxelization, max_voxels: int) -> tuple[Voxelization, torch.Tensor]:
+    """Keep a random subset of at most ``max_voxels`` voxels per scan (torch's global RNG).
+
+    Returns the reduced grid (``inverse`` over the kept points only, voxels still sorted) and
+    ``point_index``, the original indices of the points whose voxel was kept, in increasing order.
+    """
+    coords = voxels.coords
+    counts = torch.bincount(coords[:, 0].long())
+    if counts.numel() == 0 or int(counts.max()) <= max_voxels:
+        return voxels, torch.arange(voxels.inverse.numel(), device=coords.device)
+    starts = torch.cumsum(counts, 0) - counts
+    keep = torch.zeros(coords.shape[0], dtype=torch.bool, device=coords.device)
+    for start, count in zip(starts.tolist(), counts.tolist(), strict=True):  # scans are contiguous
+        chosen = (
+            torch.randperm(count, device=coords.device)[:max_voxels] if count > max_voxels else slice(None)
+        )
+        keep[start : start + count][chosen] = True
+    new_id = torch.cumsum(keep, 0) - 1
+    point_index = torch.nonzero(keep[voxels.inverse]).squeeze(1)
+    capped = dataclasses.replace(
+        voxels,
+        coords=coords[keep],
+        inverse=new_id[voxels.inverse[point_index]],
+        first=voxels.first[keep],
+        counts=voxels.counts[keep],
+    )
+    return capped, point_index
+
+
+# --------------------------------------------------------------------------------------------------
+# Segmentor
+
+
+class _BackendRef:
+    """Holds a backend outside the module tree: shared (not copied) by ``deepcopy``, dropped by pickle."""
+
+    def __init__(self, backend: SparseBackend | None) -> None:
+        self.backend = backend
+
+    def __deepcopy__(self, memo: dict[int, Any]) -> _BackendRef:
+        return self
+
+    def __reduce__(self) -> tuple[type[_BackendRef], tuple[None]]:
+        return (_BackendRef, (None,))
+
+
+def _default_backend() -> SparseBackend:
+    """The backend used when none is given: the built-in native one."""
+    from lidarseg_cli.backends.native import backend
+
+    return backend
+
+
+class MinkUNet(nn.Module):
+    """Voxel segmentor: voxelize → MinkUNet backbone → ``Linear`` head → logits for every point.
+
+    * :meth:`forward` returns logits ``[N, num_classes]`` for *every* point of the batch, in the
+      batch's order (the voxel cap is never applied here), so evaluation covers all points.
+    * :meth:`forward_train` applies the training voxel cap (``max_voxels`` per scan, only in
+      training mode): it returns logits for the points of the kept voxels and their indices into
+      the batch; supervise with ``model.loss(logits, batch.labels[point_index])``.
+
+    The backend comes from the ``backend`` argument of the call, else the one given at
+    construction, else the built-in native backend.
+    """
+
+    def __init__(
+        self,
+        config: MinkUNetConfig,
+        num_classes: int,
+        *,
+        voxel_size: float = 0.05,
+        max_voxels: int | None = None,
+        backend: SparseBackend | None = None,
+        variant: str = "",
+    ) -> None:
+        super().__init__()
+        self.config = config
+        self.num_classes = num_classes
+        self.voxel_size = float(voxel_size)
+        self.max_voxels = max_voxels
+        self.variant = variant
+        self._backend = _BackendRef(backend)
+        self.backbone = MinkUNetBackbone(config)
+        self.head = nn.Linear(self.backbone.out_channels, num_classes)
+
+    @property
+    def backend(self) -> SparseBackend | None:
+        """The backend given at construction (``None``: resolved at call time)."""
+        return self._backend.backend
+
+    @backend.setter
+    def backend(self, backend: SparseBackend | None) -> None:
+        self._backend = _BackendRef(backend)
+
+    def voxelize(self, batch: PointBatch) -> Voxelization:
+        """The batch's voxel grid at ``voxel_size`` (floor, minus each scan's minimum; sorted)."""
+        if batch.points.shape[1] < self.config.in_channels:
+            raise DataError(
+                f"MinkUNet needs {self.config.in_channels} point features, "
+                f"the batch has {batch.points.shape[1]}"
+            )
+        return voxelize(batch.points[:, :3], self.voxel_size, batch.batch_index)
+
+    def forward_voxels(
+        self, points: torch.Tensor, voxels: Voxelization, backend: SparseBackend | None = None
+    ) -> torch.Tensor:
+        """Logits ``[V, num_classes]`` of the voxels, each fed the features of its first point."""
+        if backend is None:
+            backend = self.backend if self.backend is not None else _default_backend()
+        feats = points[voxels.first, : self.config.in_channels].float()
+        x = backend.sparse_tensor(voxels.coords, feats)
+        return self.head(self.backbone(x).feats)
+
+    def forward(self, batch: PointBatch, backend: SparseBackend | None = None) -> torch.Tensor:
+        """Logits ``[N, num_classes]`` for every point of ``batch``, in the batch's point order."""
+        voxels = self.voxelize(batch)
+        return self.forward_voxels(batch.points, voxels, backend)[voxels.inverse]
+
+    def forward_train(
+        self, batch: PointBatch, backend: SparseBackend | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(logits [M, C], point_index [M])`` after the training voxel cap (all points without one)."""
+        voxels = self.voxelize(batch)
+        if self.training and self.max_voxels is not None:
+            voxels, point_index = _cap_voxels(voxels, self.max_voxels)
+        else:
+            point_index = torch.arange(batch.points.shape[0], device=batch.points.device)
+        return self.forward_voxels(batch.points, voxels, backend)[voxels.inverse], point_index
+
+    def loss(self, logits: torch.Tensor, labels: torch.Tensor) -> torch.Tensor:
+        """Cross-entropy averaged over points whose label is not ``IGNORE_INDEX`` (0 if there are none)."""
+        labels = labels.long()
+        if not bool((labels != IGNORE_INDEX).any()):
+            return logits.sum() * 0.0
+        return F.cross_entropy(logits, labels, ignore_index=IGNORE_INDEX)
+
+    def training_loss(self, batch: PointBatch, backend: SparseBackend | None = None) -> torch.Tensor:
+        """One supervised step's loss: :meth:`forward_train` then :meth:`loss` on the kept points."""
+        if batch.labels is None:
+            raise DataError("a training batch needs labels")
+        logits, point_index = self.forward_train(batch, backend)
+        return self.loss(logits, batch.labels[point_index])
+
+    def extra_repr(self) -> str:
+        return f"variant={self.variant!r}, num_classes={self.num_classes}, voxel_size={self.voxel_size}"
+
+
+# --------------------------------------------------------------------------------------------------
+# Variants
+
+_W32 = {
+    "base": 32,
+    "encoder_channels": (32, 64, 128, 256),
+    "decoder_channels": (256, 128, 96, 96),
+}
+
+
+def _width(scale: float) -> dict[str, Any]:
+    """W32 channels times ``scale``, truncated (W16 = 0.5, W20 = 0.64)."""
+
+    def scaled(channels: Sequence[int]) -> tuple[int, int, int, int]:
+        a, b, c, d = (int(ch * scale) for ch in channels)
+        return (a, b, c, d)
+
+    return {
+        "base": int(_W32["base"] * scale),
+        "encoder_channels": scaled(_W32["encoder_channels"]),
+        "decoder_channels": scaled(_W32["decoder_channels"]),
+    }
+
+
+CONFIGS: dict[str, MinkUNetConfig] = {
+    "18-w16": MinkUNetConfig(block="basic", encoder_blocks=(2, 2, 2, 2), **_width(0.5)),
+    "18-w20": MinkUNetConfig(block="basic", encoder_blocks=(2, 2, 2, 2), **_width(0.64)),
+    "18-w32": MinkUNetConfig(block="basic", encoder_blocks=(2, 2, 2, 2), **_W32),
+    "34-w32": MinkUNetConfig(block="basic", encoder_blocks=(2, 3, 4, 6), **_W32),
+    "50-w32": MinkUNetConfig(block="bottleneck", encoder_blocks=(2, 3, 4, 6), **_W32),
+    "101-w32": MinkUNetConfig(block="bottleneck", encoder_blocks=(2, 3, 4, 23), **_W32),
+}
+"""Architecture of every variant, by variant name."""
+
+_OPTIONS = ("voxel_size", "max_voxels", "backend", "in_channels")
+
+
+def _is_positive_int(value: object) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool) and value >= 1
+
+
+def _build(variant: str, num_classes: int, options: dict[str, Any]) -> MinkUNet:
+    unknown = sorted(set(options) - set(_OPTIONS))
+    if unknown:
+        raise ConfigError(
+            f"unknown MinkUNet option(s): {', '.join(unknown)}", hint=f"valid options: {', '.join(_OPTIONS)}"
+        )
+    if not _is_positive_int(num_classes):
+        raise ConfigError(f"num_classes must be a positive integer, got {num_classes!r}")
+    voxel_size = options.get("voxel_size", 0.05)
+    if isinstance(voxel_size, bool) or not isinstance(voxel_size, (int, float)) or not voxel_size > 0:
+        raise ConfigError(f"voxel_size must be a positive number of metres, got {voxel_size!r}")
+    max_voxels = options.get("max_voxels")
+    if max_voxels is not None and not _is_positive_int(max_voxels):
+        raise ConfigError(f"max_voxels must be a positive integer or None, got {max_voxels!r}")
+    config = CONFIGS[variant]
+    in_channels = options.get("in_channels", config.in_channels)
+    if not _is_positive_int(in_channels):
+        raise ConfigError(f"in_channels must be a positive integer, got {in_channels!r}")
+    if in_channels != config.in_channels:
+        config = MinkUNetConfig(**{**config.__dict__, "in_channels": in_channels})
+    return MinkUNet(
+        config,
+        num_classes,
+        voxel_size=float(voxel_size),
+        max_voxels=max_voxels,
+        backend=options.get("backend"),
+        variant=variant,
+    )
+
+
+def minkunet18_w16(num_classes: int = 19, **options: Any) -> MinkUNet:
+    """MinkUNet-18-W16: basic blocks, base 16 (5,435,235 parameters with 19 classes)."""
+    return _build("18-w16", num_classes, options)
+
+
+def minkunet18_w20(num_classes: int = 19, **options: Any) -> MinkUNet:
+    """MinkUNet-18-W20: basic blocks, 0.64 × W32 channels (8,771,298 parameters with 19 classes)."""
+    return _build("18-w20", num_classes, options)
+
+
+def minkunet18_w32(num_classes: int = 19, **options: Any) -> MinkUNet:
+    """MinkUNet-18-W32: basic blocks, base 32 (21,723,315 parameters with 19 classes)."""
+    return _build("18-w32", num_classes, options)
+
+
+def minkunet34_w32(num_classes: int = 19, **options: Any) -> MinkUNet:
+    """MinkUNet-34-W32: basic blocks 2,3,4,6 (37,875,123 parameters with 19 classes)."""
+    return _build("34-w32", num_classes, options)
+
+
+def minkunet50_w32(num_classes: int = 19, **options: Any) -> MinkUNet:
+    """MinkUNet-50-W32: expansion-4 bottlenecks 2,3,4,6 (about 31.78 M parameters)."""
+    return _build("50-w32", num_classes, options)
+
+
+def minkunet101_w32(num_classes: int = 19, **options: Any) -> MinkUNet:
+    """MinkUNet-101-W32: expansion-4 bottlenecks 2,3,4,23 (about 70.83 M parameters)."""
+    return _build("101-w32", num_classes, options)
+
+
+family = ModelFamily(
+    name="minkunet",
+    representation="voxel",
+    variants={
+        "18-w16": minkunet18_w16,
+        "18-w20": minkunet18_w20,
+        "18-w32": minkunet18_w32,
+        "34-w32": minkunet34_w32,
+        "50-w32": minkunet50_w32,
+        "101-w32": minkunet101_w32,
+    },
+    description="Sparse 3D residual U-Net on voxels (MinkowskiNet); options: " + ", ".join(_OPTIONS),
+    default_variant="34-w32",
+)
+"""The MinkUNet family, registered as the ``minkunet`` entry point of ``lidarseg.models``."""
