@@ -1,16 +1,15 @@
 """Segmentation models: the family registry, model creation and parameter counting.
 
-Families are looked up by :func:`_families`, the one place that knows where they come from (today a
-lazily imported dict of built-ins; later the ``lidarseg.models`` entry-point registry).
+Families come from the ``lidarseg.models`` entry-point group, built-ins and plugins alike.
 """
 
 from __future__ import annotations
 
-import importlib
 from typing import TYPE_CHECKING, Any
 
-from lidarseg_cli.errors import ConfigError
+from lidarseg_cli.errors import PluginError
 from lidarseg_cli.models.api import MODEL_API_VERSION, ModelFamily
+from lidarseg_cli.plugins import PluginRegistry
 
 if TYPE_CHECKING:
     from torch import nn
@@ -24,32 +23,21 @@ __all__ = [
     "list_models",
 ]
 
-_BUILTIN_FAMILIES: dict[str, str] = {
-    "minkunet": "lidarseg_cli.models.minkunet:family",
-}
-"""Built-in families as ``name -> "module:attribute"``; imported only when first asked for."""
+def get_family(name: str, registry: PluginRegistry | None = None) -> ModelFamily:
+    """The family registered as ``name`` in ``lidarseg.models`` (built-in or plugin).
 
-
-def _load(target: str) -> ModelFamily:
-    module_name, _, attribute = target.partition(":")
-    family = getattr(importlib.import_module(module_name), attribute)
+    Raises :class:`ConfigError` listing the installed families for an unknown name and
+    :class:`~lidarseg_cli.errors.PluginError` for a plugin that fails to load.
+    """
+    registry = registry or PluginRegistry()
+    family = registry.load("models", name)
     if not isinstance(family, ModelFamily):
-        raise TypeError(f"{target} is not a ModelFamily")
+        rec = registry.record("models", name)
+        raise PluginError(
+            f"model plugin {name!r} from {rec.distribution} is not a ModelFamily ({type(family).__name__})",
+            hint="its entry point must name a lidarseg_cli.models.api.ModelFamily",
+        )
     return family
-
-
-def _families() -> dict[str, str]:
-    """Every known family name and where its :class:`ModelFamily` lives (swap for the plugin registry)."""
-    return dict(_BUILTIN_FAMILIES)
-
-
-def get_family(name: str) -> ModelFamily:
-    """The family called ``name``; raises :class:`ConfigError` listing the known families."""
-    families = _families()
-    if name not in families:
-        valid = ", ".join(sorted(families))
-        raise ConfigError(f"unknown model family {name!r}", hint=f"choose one of: {valid}")
-    return _load(families[name])
 
 
 def create_model(family_name: str, variant: str, *, num_classes: int, **options: Any) -> nn.Module:
@@ -59,8 +47,9 @@ def create_model(family_name: str, variant: str, *, num_classes: int, **options:
 
 def list_models(family_name: str | None = None) -> list[str]:
     """Every model as ``"family/variant"``, in registration order, optionally of one family only."""
-    names = [family_name] if family_name is not None else sorted(_families())
-    return [f"{name}/{variant}" for name in names for variant in get_family(name).variant_names()]
+    registry = PluginRegistry()
+    names = [family_name] if family_name is not None else registry.names("models")
+    return [f"{name}/{variant}" for name in names for variant in get_family(name, registry).variant_names()]
 
 
 def count_parameters(model: nn.Module) -> int:
