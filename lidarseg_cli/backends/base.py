@@ -84,7 +84,7 @@ class SparseCache:
     never touch it directly.
     """
 
-    coords: dict[Triple, "torch.Tensor"] = field(default_factory=dict)
+    coords: dict[Triple, torch.Tensor] = field(default_factory=dict)
     kernel_maps: dict[Any, Any] = field(default_factory=dict)
 
 
@@ -92,13 +92,13 @@ class SparseCache:
 class SparseTensor:
     """Integer coordinates with batch index, features, tensor stride and the shared cache."""
 
-    coords: "torch.Tensor"
-    feats: "torch.Tensor"
+    coords: torch.Tensor
+    feats: torch.Tensor
     stride: Triple
-    backend: "SparseBackend"
+    backend: SparseBackend
     cache: SparseCache
 
-    def replace(self, feats: "torch.Tensor") -> "SparseTensor":
+    def replace(self, feats: torch.Tensor) -> SparseTensor:
         """The same sites with new features (for batch norm, activations, heads)."""
         return SparseTensor(self.coords, feats, self.stride, self.backend, self.cache)
 
@@ -122,15 +122,15 @@ class SparseBackend(Protocol):
         """Devices, dtypes and ops supported here, and whether the library is usable at all."""
         ...
 
-    def sparse_tensor(self, coords: "torch.Tensor", feats: "torch.Tensor", stride: Triple = (1, 1, 1)) -> SparseTensor:
+    def sparse_tensor(self, coords: torch.Tensor, feats: torch.Tensor, stride: Triple = (1, 1, 1)) -> SparseTensor:
         """Wrap integer coordinates ``[N, 4]`` and features ``[N, C]`` into a fresh tensor."""
         ...
 
     def conv3d(
         self,
         x: SparseTensor,
-        weight: "torch.Tensor",
-        bias: "torch.Tensor | None",
+        weight: torch.Tensor,
+        bias: torch.Tensor | None,
         *,
         kernel_size: Triple,
         stride: Triple,

@@ -1,0 +1,169 @@
+"""Kernel maps of the native backend: which input site feeds which output site through which offset.
+
+Coordinates are packed into int64 keys (:func:`lidarseg_cli.backends.points.pack_keys`, linear in
+every field). A submanifold map sorts the keys once (voxelized and downsampled coordinates are
+already sorted, so usually not even that) and answers the queries of all offsets with a single
+``torch.searchsorted``; only half of the non-centre offsets are searched because the pairs of
+``-d`` are the pairs of ``d`` with input and output swapped, and the centre offset is the identity.
+A strided map derives the candidate output of every (input, offset) arithmetically and numbers
+the outputs with one ``torch.unique``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+
+import torch
+
+from lidarseg_cli.backends.base import Triple
+from lidarseg_cli.backends.points import _BIAS, _RADIX, check_coords, offset_key, pack_keys, unpack_keys
+
+
+@dataclass(frozen=True)
+class KernelMap:
+    """Pairs ``(in_idx[p], out_idx[p])`` grouped in segments ``(kernel index, start, count)``.
+
+    Within one segment both index columns are unique (a kernel offset connects every site to at
+    most one other), so scattering segment by segment is free of write conflicts. ``centre`` is a
+    kernel index applied as the identity map (``out = in``) without any gather or scatter.
+    """
+
+    in_idx: torch.Tensor
+    out_idx: torch.Tensor
+    segments: tuple[tuple[int, int, int], ...]
+    centre: int | None
+    n_in: int
+    n_out: int
+    in_coords: torch.Tensor
+    out_coords: torch.Tensor
+    out_keys: torch.Tensor | None = None
+    """Sorted packed keys of ``out_coords`` when known (strided maps), reused by later maps."""
+
+    @property
+    def num_pairs(self) -> int:
+        """Neighbour pairs including the identity centre."""
+        return int(self.in_idx.numel()) + (self.n_in if self.centre is not None else 0)
+
+    def transposed(self) -> KernelMap:
+        """The adjoint map: same offsets, input and output swapped."""
+        return replace(
+            self,
+            in_idx=self.out_idx,
+            out_idx=self.in_idx,
+            n_in=self.n_out,
+            n_out=self.n_in,
+            in_coords=self.out_coords,
+            out_coords=self.in_coords,
+            out_keys=None,
+        )
+
+
+def kernel_index(d: tuple[int, int, int], kernel: Triple) -> int:
+    """Canonical (C-order) index of the kernel position ``d`` (``0 <= d < k``)."""
+    return (d[0] * kernel[1] + d[1]) * kernel[2] + d[2]
+
+
+def build_submanifold(
+    coords: torch.Tensor, kernel: Triple, keys: torch.Tensor | None = None, assume_sorted: bool = False
+) -> KernelMap:
+    """Map of a stride-1 convolution with an odd kernel centred on every active site.
+
+    Offsets sharing ``(d0, d1)`` are answered by one ``searchsorted`` for the lowest ``d2`` followed
+    by a walk through the sorted keys (the neighbours along the last axis are adjacent there), so
+    a 3³ kernel needs 5 searches instead of 26. ``keys``/``assume_sorted`` let callers pass the
+    packed keys they already have (e.g. from ``torch.unique``).
+    """
+    n = int(coords.shape[0])
+    volume = math.prod(kernel)
+    centre = volume // 2
+    device = coords.device
+    if keys is None:
+        keys = pack_keys(coords)
+    perm: torch.Tensor | None = None
+    if not assume_sorted and n > 1 and not bool((keys[1:] > keys[:-1]).all()):
+        keys, perm = torch.sort(keys)
+    empty = torch.empty(0, dtype=torch.int64, device=device)
+    if n == 0 or centre == 0:
+        return KernelMap(empty, empty, (), centre, n, n, coords, coords)
+    r0, r1, r2 = (k // 2 for k in kernel)
+    k2 = kernel[2]
+    rows = [(a, b) for a in range(kernel[0]) for b in range(kernel[1])]
+    rows = rows[: centre // k2 + 1]  # rows holding kernel indices below the centre
+    deltas = torch.tensor([offset_key((a - r0, b - r1, -r2)) for a, b in rows], dtype=torch.int64, device=device)
+    low = keys[None, :] + deltas[:, None]  # [R, N], every row sorted
+    pos = torch.searchsorted(keys, low)
+    srcs: list[torch.Tensor] = []
+    dsts: list[torch.Tensor] = []
+    counts: list[int] = []
+    last = n - 1
+    for r in range(len(rows)):
+        p = pos[r]
+        for t in range(k2):
+            kidx = r * k2 + t
+            if kidx >= centre:
+                break
+            hit = keys[p.clamp(max=last)] == low[r] + t
+            dst = hit.nonzero().squeeze(1)
+            srcs.append(p[dst])
+            dsts.append(dst)
+            counts.append(int(dst.numel()))
+            if t + 1 < k2:
+                p = p + hit
+    src = torch.cat(srcs)
+    dst = torch.cat(dsts)
+    if perm is not None:
+        src, dst = perm[src], perm[dst]
+    half_pairs = int(src.numel())
+    segments: list[tuple[int, int, int]] = []
+    start = 0
+    for h, count in enumerate(counts):
+        if count:
+            segments.append((h, start, count))
+            segments.append((volume - 1 - h, half_pairs + start, count))
+        start += count
+    segments.sort(key=lambda s: s[1])
+    in_idx = torch.cat([src, dst])
+    out_idx = torch.cat([dst, src])
+    return KernelMap(in_idx, out_idx, tuple(segments), centre, n, n, coords, coords)
+
+
+def build_strided(coords: torch.Tensor, kernel: Triple, stride: Triple, padding: Triple) -> KernelMap:
+    """Map of a strided convolution: input ``c`` feeds output ``o`` through ``d`` iff ``c = o*s - p + d``.
+
+    Output coordinates are every ``o`` reached by an active input (unbounded grid), sorted by key.
+    """
+    n = int(coords.shape[0])
+    device = coords.device
+    c = coords.to(torch.int64)
+    key = (c[:, 0] * _RADIX**3)[None, None, None, :]
+    valid: torch.Tensor | None = None
+    shapes = ((-1, 1, 1, 1), (1, -1, 1, 1), (1, 1, -1, 1))
+    for axis in range(3):
+        d = torch.arange(kernel[axis], device=device, dtype=torch.int64)
+        t = c[:, axis + 1][None, :] + padding[axis] - d[:, None]  # [k_a, N]
+        ok = torch.remainder(t, stride[axis]) == 0
+        o = torch.div(t, stride[axis], rounding_mode="floor")
+        part = (o + _BIAS) * _RADIX ** (2 - axis)
+        key = key + part.view(*shapes[axis][:3], n)
+        ok = ok.view(*shapes[axis][:3], n)
+        valid = ok if valid is None else valid & ok
+    assert valid is not None
+    volume = math.prod(kernel)
+    key = key.reshape(volume, n)
+    valid = valid.reshape(volume, n)
+    counts = valid.sum(dim=1).tolist()
+    cand = key[valid]
+    in_idx = torch.arange(n, device=device).expand(volume, n)[valid]
+    out_keys, out_idx = torch.unique(cand, sorted=True, return_inverse=True)
+    out_coords = unpack_keys(out_keys)
+    check_coords(out_coords)
+    segments: list[tuple[int, int, int]] = []
+    start = 0
+    for k, count in enumerate(counts):
+        if count:
+            segments.append((k, start, count))
+        start += count
+    return KernelMap(
+        in_idx, out_idx, tuple(segments), None, n, int(out_keys.numel()), coords, out_coords, out_keys
+    )

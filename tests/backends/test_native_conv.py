@@ -1,0 +1,206 @@
+"""Native sparse convolutions against dense float64 ``torch.nn.functional`` references."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+from backends.dense_reference import dense_strided, dense_subm, dense_transposed
+
+from lidarseg_cli.backends.native import NativeBackend
+
+torch.set_num_threads(2)
+
+
+def random_sites(n: int, extent: int, batches: int = 2, seed: int = 0) -> torch.Tensor:
+    """Unique random coordinates ``(b, i, j, k)`` in ``[0, extent)³``, int32."""
+    g = torch.Generator().manual_seed(seed)
+    raw = torch.cat(
+        [torch.randint(0, batches, (n, 1), generator=g), torch.randint(0, extent, (n, 3), generator=g)], dim=1
+    )
+    unique = torch.unique(raw, dim=0).to(torch.int32)
+    return unique[torch.randperm(unique.shape[0], generator=g)]  # unsorted: exercises the permutation
+
+
+def make_input(n: int = 300, extent: int = 9, cin: int = 3, seed: int = 0, dtype=torch.float64):
+    be = NativeBackend()
+    coords = random_sites(n, extent, seed=seed)
+    g = torch.Generator().manual_seed(seed + 1)
+    feats = torch.randn(coords.shape[0], cin, generator=g, dtype=dtype)
+    return be, coords, feats
+
+
+def rand_weight(kernel, cin: int, cout: int, seed: int = 2, dtype=torch.float64) -> torch.Tensor:
+    g = torch.Generator().manual_seed(seed)
+    return torch.randn(math.prod(kernel), cin, cout, generator=g, dtype=dtype)
+
+
+def check_grads(sparse_out, dense_out, feats_s, w_s, feats_d, w_d, tol=1e-10):
+    g = torch.Generator().manual_seed(7)
+    upstream = torch.randn(dense_out.shape, generator=g, dtype=dense_out.dtype)
+    torch.testing.assert_close(sparse_out, dense_out, rtol=tol, atol=tol)
+    gs = torch.autograd.grad(sparse_out, (feats_s, w_s), upstream)
+    gd = torch.autograd.grad(dense_out, (feats_d, w_d), upstream)
+    torch.testing.assert_close(gs[0], gd[0], rtol=tol, atol=tol)
+    torch.testing.assert_close(gs[1], gd[1], rtol=tol, atol=tol)
+
+
+SUBM_KERNELS = [(3, 3, 3), (1, 3, 3), (3, 1, 3), (3, 1, 1), (1, 3, 1), (1, 1, 3), (1, 1, 1), (5, 3, 1)]
+
+
+@pytest.mark.parametrize("kernel", SUBM_KERNELS)
+def test_submanifold_matches_dense(kernel):
+    be, coords, feats = make_input(cin=3)
+    w = rand_weight(kernel, 3, 4)
+    fs, ws = feats.clone().requires_grad_(), w.clone().requires_grad_()
+    fd, wd = feats.clone().requires_grad_(), w.clone().requires_grad_()
+    x = be.sparse_tensor(coords, fs)
+    y = be.conv3d(x, ws, None, kernel_size=kernel, stride=(1, 1, 1), padding=(0, 0, 0), transposed=False)
+    assert torch.equal(y.coords, coords) and y.stride == (1, 1, 1)
+    check_grads(y.feats, dense_subm(coords, fd, wd, kernel), fs, ws, fd, wd)
+
+
+STRIDED = [
+    ((2, 2, 2), (2, 2, 2), (0, 0, 0)),
+    ((3, 3, 3), (2, 2, 2), (1, 1, 1)),
+    ((3, 3, 3), (2, 2, 1), (1, 1, 1)),
+    ((2, 2, 1), (2, 2, 1), (0, 0, 0)),
+    ((1, 3, 3), (1, 2, 2), (0, 1, 1)),
+    ((3, 1, 3), (2, 1, 2), (1, 0, 1)),
+    ((3, 3, 3), (3, 3, 3), (0, 0, 0)),
+]
+
+
+@pytest.mark.parametrize(("kernel", "stride", "padding"), STRIDED)
+def test_strided_and_transposed_match_dense(kernel, stride, padding):
+    be, coords, feats = make_input(cin=3, extent=11, seed=3)
+    w = rand_weight(kernel, 3, 5)
+    fs, ws = feats.clone().requires_grad_(), w.clone().requires_grad_()
+    fd, wd = feats.clone().requires_grad_(), w.clone().requires_grad_()
+    x = be.sparse_tensor(coords, fs)
+    y = be.conv3d(x, ws, None, kernel_size=kernel, stride=stride, padding=padding, transposed=False)
+    assert y.stride == stride
+    # every output reached, nothing else: the set of o with c = o*s - p + d for some active c, d
+    expect = set()
+    for b, *c in coords.tolist():
+        for d in torch.cartesian_prod(*(torch.arange(k) for k in kernel)).view(-1, 3).tolist():
+            t = [c[a] + padding[a] - d[a] for a in range(3)]
+            if all(t[a] % stride[a] == 0 for a in range(3)):
+                expect.add((b, *(t[a] // stride[a] for a in range(3))))
+    assert {tuple(r) for r in y.coords.tolist()} == expect
+    dense = dense_strided(coords, fd, wd, kernel, stride, padding, y.coords)
+    check_grads(y.feats, dense, fs, ws, fd, wd)
+
+    # transposed conv back to the finer level: the adjoint, coordinates restored from the cache
+    wt = rand_weight(kernel, 5, 2, seed=4)
+    ys = y.feats.detach().clone().requires_grad_()
+    yd = y.feats.detach().clone().requires_grad_()
+    wts, wtd = wt.clone().requires_grad_(), wt.clone().requires_grad_()
+    up = be.conv3d(y.replace(ys), wts, None, kernel_size=kernel, stride=stride, padding=padding, transposed=True)
+    assert up.stride == (1, 1, 1) and torch.equal(up.coords, coords)
+    dense_up = dense_transposed(y.coords, yd, wtd, kernel, stride, padding, coords)
+    check_grads(up.feats, dense_up, ys, wts, yd, wtd)
+
+
+def test_unet_chain_restores_every_level_and_reuses_maps():
+    be, coords, feats = make_input(n=500, cin=2, extent=16, seed=5)
+    x = be.sparse_tensor(coords, feats)
+    kw = {"padding": (0, 0, 0), "transposed": False}
+    w_s = rand_weight((3, 3, 3), 2, 2)
+    w_d = rand_weight((2, 2, 2), 2, 2)
+    levels = [x]
+    for _ in range(3):
+        t = be.conv3d(levels[-1], w_s, None, kernel_size=(3, 3, 3), stride=(1, 1, 1), **kw)
+        t = be.conv3d(t, w_s, None, kernel_size=(3, 3, 3), stride=(1, 1, 1), **kw)
+        levels.append(be.conv3d(t, w_d, None, kernel_size=(2, 2, 2), stride=(2, 2, 2), **kw))
+    assert levels[-1].stride == (8, 8, 8)
+    built = be.stats["maps_built"]
+    assert built == 6  # one submanifold and one strided map per level, reused by the second conv
+    t = levels[-1]
+    for fine in reversed(levels[:-1]):
+        t = be.conv3d(t, w_d, None, kernel_size=(2, 2, 2), stride=(2, 2, 2), padding=(0, 0, 0), transposed=True)
+        assert t.stride == fine.stride and torch.equal(t.coords, fine.coords)
+    assert be.stats["maps_built"] == built  # transposed convs reuse the encoder maps
+    assert set(x.cache.coords) == {(1, 1, 1), (2, 2, 2), (4, 4, 4), (8, 8, 8)}
+
+
+@pytest.mark.parametrize(
+    ("kernel", "stride", "padding", "transposed"),
+    [((3, 3, 3), (1, 1, 1), (0, 0, 0), False), ((3, 3, 3), (2, 2, 1), (1, 1, 1), False),
+     ((2, 2, 2), (2, 2, 2), (0, 0, 0), True)],
+)
+def test_gradcheck_tiny(kernel, stride, padding, transposed):
+    be, coords, feats = make_input(n=40, extent=4, cin=2, seed=11)
+    x = be.sparse_tensor(coords, feats)
+    if transposed:
+        x = be.conv3d(x, rand_weight(kernel, 2, 2), None, kernel_size=kernel, stride=stride, padding=padding,
+                      transposed=False)
+    w = rand_weight(kernel, 2, 3).requires_grad_()
+    f = x.feats.detach().clone().requires_grad_()
+
+    def fn(feats: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
+        return be.conv3d(x.replace(feats), weight, None, kernel_size=kernel, stride=stride, padding=padding,
+                         transposed=transposed).feats
+
+    assert torch.autograd.gradcheck(fn, (f, w))
+
+
+def test_float32_agrees_with_float64_and_bias_is_added():
+    be, coords, feats = make_input(n=2000, extent=20, cin=16, seed=8)
+    w = rand_weight((3, 3, 3), 16, 16)
+    bias = torch.randn(16, dtype=torch.float64)
+    kw = {"kernel_size": (3, 3, 3), "stride": (1, 1, 1), "padding": (0, 0, 0), "transposed": False}
+    ref = be.conv3d(be.sparse_tensor(coords, feats), w, bias, **kw).feats
+    out = be.conv3d(be.sparse_tensor(coords, feats.float()), w.float(), bias.float(), **kw).feats
+    assert out.dtype == torch.float32
+    torch.testing.assert_close(out.double(), ref, rtol=1e-5, atol=1e-5)
+    nobias = be.conv3d(be.sparse_tensor(coords, feats), w, None, **kw).feats
+    torch.testing.assert_close(ref - nobias, bias.expand_as(ref))
+
+
+def _rel(a: torch.Tensor, b: torch.Tensor) -> float:
+    return float((a.detach().double() - b.detach().double()).norm() / b.detach().double().norm())
+
+
+@pytest.mark.parametrize("dtype", [torch.bfloat16, torch.float16])
+def test_low_precision_dtypes_and_autocast(dtype):
+    be, coords, feats = make_input(n=3000, extent=20, cin=32, seed=9, dtype=torch.float32)
+    w = rand_weight((3, 3, 3), 32, 32, dtype=torch.float32) / 10
+    kw = {"kernel_size": (3, 3, 3), "stride": (1, 1, 1), "padding": (0, 0, 0), "transposed": False}
+    ref = be.conv3d(be.sparse_tensor(coords, feats), w, None, **kw).feats
+    low = be.conv3d(be.sparse_tensor(coords, feats.to(dtype)), w.to(dtype), None, **kw).feats
+    assert low.dtype == dtype and _rel(low, ref) < 1e-2
+    fs = feats.clone().requires_grad_()
+    ws = w.clone().requires_grad_()
+    with torch.autocast("cpu", dtype=dtype):
+        out = be.conv3d(be.sparse_tensor(coords, fs), ws, None, **kw)
+        down = be.conv3d(out, w[:8].contiguous(), None, kernel_size=(2, 2, 2), stride=(2, 2, 2),
+                         padding=(0, 0, 0), transposed=False)
+    assert out.feats.dtype == dtype and down.feats.dtype == dtype
+    assert _rel(out.feats, ref) < 1e-2
+    out.feats.float().square().sum().backward()
+    fr, wr = feats.clone().requires_grad_(), w.clone().requires_grad_()
+    be.conv3d(be.sparse_tensor(coords, fr), wr, None, **kw).feats.square().sum().backward()
+    assert ws.grad is not None and ws.grad.dtype == torch.float32 and fs.grad is not None
+    assert _rel(ws.grad, wr.grad) < 2e-2 and _rel(fs.grad, fr.grad) < 2e-2
+
+
+def test_deterministic_mode_is_bitwise_reproducible_and_equal_in_value():
+    be, coords, feats = make_input(n=3000, extent=20, cin=8, seed=10, dtype=torch.float32)
+    det = NativeBackend(deterministic=True)
+    w = rand_weight((3, 3, 3), 8, 8, dtype=torch.float32)
+    kw = {"kernel_size": (3, 3, 3), "stride": (1, 1, 1), "padding": (0, 0, 0), "transposed": False}
+
+    def run(b: NativeBackend) -> tuple[torch.Tensor, torch.Tensor]:
+        f = feats.clone().requires_grad_()
+        y = b.conv3d(b.sparse_tensor(coords, f), w, None, **kw).feats
+        y.sum().backward()
+        assert f.grad is not None
+        return y.detach(), f.grad
+
+    a, b = run(det), run(det)
+    assert torch.equal(a[0], b[0]) and torch.equal(a[1], b[1])
+    c = run(be)
+    torch.testing.assert_close(a[0], c[0], rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(a[1], c[1], rtol=1e-5, atol=1e-5)
