@@ -1,15 +1,243 @@
-"""``lidarseg prepare``: read a data set once and cache it in HDF5 (or generate the synthetic one)."""
+"""``lidarseg prepare``: read a data set once and cache it in HDF5 (or generate the synthetic one).
+
+Heavy modules (numpy, h5py, the dataset plugins) are imported inside the commands so that
+``lidarseg --help`` stays fast; torch is never imported here.
+"""
 
 from __future__ import annotations
 
+import os
+import time
+from pathlib import Path
+from types import TracebackType
+from typing import Annotated, Any
+
 import typer
 
-from lidarseg_cli.errors import NotBuiltError
+from lidarseg_cli.cli.options import JsonOption
+from lidarseg_cli.cli.output import emit_json, stderr
+from lidarseg_cli.errors import UsageError
 
-app = typer.Typer(help="Prepare a data set: generate (synthetic) or read and cache it in HDF5.", no_args_is_help=True)
+app = typer.Typer(
+    help="Prepare a data set: generate (synthetic) or read and cache it in HDF5 for fast training.",
+    no_args_is_help=True,
+)
+
+CacheDirOption = Annotated[
+    Path | None,
+    typer.Option(
+        "--cache-dir",
+        help="Where cache files go (default: $LIDARSEG_CACHE_DIR, else the user cache dir, e.g. ~/.cache/lidarseg).",
+    ),
+]
+WorkersOption = Annotated[
+    int, typer.Option("--workers", "-j", min=0, help="Parallel reader processes (0 = one per CPU core).")
+]
+RebuildOption = Annotated[
+    bool, typer.Option("--rebuild", help="Rebuild caches even if current; also replaces a corrupt or foreign file.")
+]
+CompressionOption = Annotated[
+    str,
+    typer.Option(
+        "--compression", help="HDF5 filter of the cache datasets: none (fastest reads, default), lzf or gzip1..gzip9."
+    ),
+]
+
+
+class _Bars:
+    """Rich progress on stderr (scans done / total, scans per second, ETA); a factory per split."""
+
+    def __init__(self, enabled: bool) -> None:
+        self.enabled = enabled
+        self.progress: Any = None
+
+    def __enter__(self) -> _Bars:
+        if self.enabled:
+            from rich.progress import (
+                BarColumn,
+                MofNCompleteColumn,
+                Progress,
+                TaskProgressColumn,
+                TextColumn,
+                TimeRemainingColumn,
+            )
+
+            self.progress = Progress(
+                TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TextColumn("scans"),
+                TaskProgressColumn(), TextColumn("{task.fields[rate]}"), TimeRemainingColumn(),
+                console=stderr(), transient=False,
+            )  # fmt: skip
+            self.progress.start()
+        return self
+
+    def __exit__(self, et: type[BaseException] | None, ev: BaseException | None, tb: TracebackType | None) -> None:
+        if self.progress is not None:
+            self.progress.stop()
+
+    def __call__(self, description: str, total: int) -> _Bar | None:
+        if self.progress is None:
+            return None
+        return _Bar(self.progress, self.progress.add_task(description, total=total, rate=""))
+
+
+class _Bar:
+    def __init__(self, progress: Any, task: Any) -> None:
+        self.progress, self.task, self.t0, self.n = progress, task, time.perf_counter(), 0
+
+    def advance(self, n: int) -> None:
+        self.n += n
+        rate = self.n / max(time.perf_counter() - self.t0, 1e-9)
+        self.progress.update(self.task, advance=n, rate=f"{rate:.1f} scans/s")
+
+    def close(self) -> None:
+        self.progress.refresh()
+
+
+def _workers(n: int) -> int:
+    return n if n > 0 else max(1, os.cpu_count() or 1)
+
+
+def _report(dataset: str, root: str, results: list[dict[str, Any]], as_json: bool, extra: dict[str, Any]) -> None:
+    if as_json:
+        emit_json("lidarseg.prepare/1", {"dataset": dataset, "root": root, **extra, "splits": results})
+        return
+    for r in results:
+        rate = r["scans"] / r["seconds"] if r["seconds"] > 0 else 0.0
+        what = (
+            f"{r['status']:<7} {r['split']:<6} {r['scans']:>6} scans {r.get('points', 0):>12,} points "
+            f"{r['bytes'] / 1e6:>9.1f} MB"
+        )
+        if r["status"] != "reused":
+            what += f"  {r['seconds']:.1f} s ({rate:.1f} scans/s"
+            what += f", {r['resumed_scans']} resumed)" if r.get("resumed_scans") else ")"
+        typer.echo(f"{what}  {r['path']}")
+
+
+def _run(
+    dataset: str,
+    cfg: Any,
+    splits: list[str] | None,
+    workers: int,
+    rebuild: bool,
+    compression: str,
+    as_json: bool,
+    extra: dict[str, Any] | None = None,
+) -> None:
+    from lidarseg_cli.datasets.cache import DEFAULT_COMPRESSION, _layout
+    from lidarseg_cli.plugins import PluginRegistry
+
+    try:
+        _layout(compression or DEFAULT_COMPRESSION, 1, 0)
+    except ValueError as exc:
+        raise UsageError(str(exc), hint="--compression none|lzf|gzip1..gzip9") from None
+    spec = PluginRegistry().load("datasets", dataset)
+    err = stderr()
+
+    def log(msg: str) -> None:
+        err.print(msg, highlight=False, markup=False)
+
+    with _Bars(enabled=True) as bars:
+        results = spec.prepare(
+            cfg,
+            splits=splits,
+            workers=_workers(workers),
+            rebuild=rebuild,
+            progress=bars,
+            log=log,
+            compression=compression,
+        )
+    root = str(spec.resolve_root(cfg))
+    _report(dataset, root, results, as_json, extra or {})
+
+
+@app.command("semantickitti")
+def semantickitti(
+    root: Annotated[
+        Path, typer.Option("--root", "-r", help="SemanticKITTI root: the folder that contains sequences/SS/velodyne.")
+    ],
+    split: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--split",
+            "-s",
+            help="Split to cache (repeatable; default: train, val and test of the official splits, or of --sequences).",
+        ),
+    ] = None,
+    sequences: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--sequences",
+            help="Comma-separated sequences of the --split at the same position, e.g. "
+            "--split train --sequences 00,01 (default: the official sequences).",
+        ),
+    ] = None,
+    labels: Annotated[
+        str, typer.Option("--labels", help="Label folder: labels (full annotations) or scribbles (ScribbleKITTI).")
+    ] = "labels",
+    cache_dir: CacheDirOption = None,
+    workers: WorkersOption = 0,
+    rebuild: RebuildOption = False,
+    compression: CompressionOption = "none",
+    as_json: JsonOption = False,
+) -> None:
+    """Read every scan of the chosen SemanticKITTI splits once and write one HDF5 cache file per split.
+
+    Resumable: an interrupted run keeps its finished scans and a rerun continues; a cache whose
+    sources are unchanged is reused, a changed one rebuilt (the old file stays until the new one is
+    complete).
+    """
+    from lidarseg_cli.config.schema import DatasetConfig
+
+    splits = list(split or [])
+    seqs = list(sequences or [])
+    if seqs and len(seqs) != len(splits):
+        raise UsageError(
+            f"{len(seqs)} --sequences for {len(splits)} --split",
+            hint="give one --sequences per --split, e.g. --split train --sequences 00,01 --split val --sequences 08",
+        )
+    if labels not in ("labels", "scribbles"):
+        raise UsageError(f"--labels must be labels or scribbles, not {labels!r}")
+    custom = {s: [q.strip() for q in seq.split(",") if q.strip()] for s, seq in zip(splits, seqs, strict=True)}
+    cfg = DatasetConfig(
+        name="semantickitti",
+        root=str(root),
+        splits=custom,
+        labels=labels,  # type: ignore[arg-type]
+        cache_dir=str(cache_dir) if cache_dir else None,
+    )
+    _run("semantickitti", cfg, splits or None, workers, rebuild, compression, as_json)
 
 
 @app.command("synthetic")
-def synthetic() -> None:
-    """Generate the synthetic street-scene data set and cache it."""
-    raise NotBuiltError("`lidarseg prepare synthetic` is not built yet")
+def synthetic(
+    scans: Annotated[int, typer.Option("--scans", min=1, help="Training scans to generate (sequence 00).")] = 48,
+    val_scans: Annotated[int, typer.Option("--val-scans", min=1, help="Validation scans (sequence 01).")] = 8,
+    test_scans: Annotated[int, typer.Option("--test-scans", min=0, help="Test scans (sequence 02).")] = 4,
+    seed: Annotated[int, typer.Option("--seed", min=0, help="Seed of the scenes; val and test derive their own.")] = 0,
+    root: Annotated[
+        Path | None,
+        typer.Option(
+            "--root",
+            "-r",
+            help="Where the scans are written (default: the user data dir, e.g. ~/.local/share/lidarseg/synthetic).",
+        ),
+    ] = None,
+    cache_dir: CacheDirOption = None,
+    workers: WorkersOption = 0,
+    rebuild: RebuildOption = False,
+    compression: CompressionOption = "none",
+    as_json: JsonOption = False,
+) -> None:
+    """Generate the synthetic street-scene data set (SemanticKITTI layout and labels) and cache it.
+
+    Deterministic for a seed; an existing data set with the same settings is reused, so this is
+    cheap to rerun. Training presets on `synthetic` do this step automatically.
+    """
+    from lidarseg_cli.config.schema import DatasetConfig, SyntheticConfig
+
+    cfg = DatasetConfig(
+        name="synthetic", root=str(root) if root else None, cache_dir=str(cache_dir) if cache_dir else None,
+        synthetic=SyntheticConfig(train_scans=scans, val_scans=val_scans, test_scans=test_scans, seed=seed),
+    )  # fmt: skip
+    extra = {"synthetic": {"train_scans": scans, "val_scans": val_scans, "test_scans": test_scans, "seed": seed}}
+    _run("synthetic", cfg, None, workers, rebuild, compression, as_json, extra)

@@ -1,0 +1,230 @@
+"""The dataset plugin contract and the scan reader shared by every SemanticKITTI-layout data set.
+
+A dataset plugin is a :class:`DatasetSpec` object registered in the ``lidarseg.datasets`` entry-point
+group. The toolbox only talks to it through this contract: list the scans of a split, read one
+scan, and (generic, provided here) cache and open splits. This module is numpy-only: importing it
+never imports torch.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal, Protocol
+
+import numpy as np
+
+from lidarseg_cli.errors import DataError
+
+IGNORE_INDEX = 255
+"""Train id of unlabelled/ignored points; equal to ``lidarseg_cli.data.batch.IGNORE_INDEX`` (torch-free copy)."""
+
+API_VERSION = 1
+"""Dataset plugin API implemented by this toolbox (``DatasetSpec.api_version``)."""
+
+
+@dataclass(frozen=True)
+class DatasetInfo:
+    """Static facts about a data set's labels: what the model predicts and how it is scored.
+
+    ``raw_to_train`` is a lookup table ``uint8 [65536]`` indexed by the raw semantic id
+    (``label & 0xFFFF``); every id that is not an evaluated class maps to ``ignore_index``.
+    ``train_to_raw`` is the official inverse map ``int64 [C]`` used to write predictions.
+    """
+
+    name: str
+    class_names: tuple[str, ...]
+    palette: np.ndarray
+    ignore_index: int
+    raw_to_train: np.ndarray
+    train_to_raw: np.ndarray
+    default_splits: dict[str, tuple[str, ...]]
+    miou_convention: Literal["semantickitti", "nuscenes"] = "semantickitti"
+    unlabelled_splits: tuple[str, ...] = ()
+    api_version: int = API_VERSION
+
+    @property
+    def num_classes(self) -> int:
+        return len(self.class_names)
+
+    def map_labels(self, raw: np.ndarray) -> np.ndarray:
+        """Raw uint32 label words -> train ids (uint8, ``ignore_index`` for everything not evaluated)."""
+        return self.raw_to_train[np.asarray(raw, dtype=np.uint32) & 0xFFFF]
+
+    def label_map_hash(self) -> str:
+        """Digest of the raw -> train mapping; a cache built with another mapping is stale."""
+        return hashlib.blake2b(np.ascontiguousarray(self.raw_to_train).tobytes(), digest_size=8).hexdigest()
+
+
+@dataclass(frozen=True)
+class ScanRef:
+    """Where one scan lives: ``scan_id`` is ``"SS/NNNNNN"``; ``label`` is None for unlabelled splits."""
+
+    scan_id: str
+    points: Path
+    label: Path | None
+
+
+@dataclass
+class Scan:
+    """One decoded scan: points float32 [N, 4], raw uint32 label words [N] (or None), content digest."""
+
+    ref: ScanRef
+    points: np.ndarray
+    raw: np.ndarray | None
+    digest: str
+
+
+class ScanSource(Protocol):
+    """What ``DatasetSpec.open`` returns: an indexable collection of scan items (numpy arrays)."""
+
+    info: DatasetInfo
+    split: str
+
+    def __len__(self) -> int: ...
+
+    def __getitem__(self, index: int) -> dict[str, Any]: ...
+
+    def scan_ids(self) -> list[str]: ...
+
+
+@dataclass(frozen=True)
+class DatasetSpec:
+    """A dataset plugin: the object behind a ``lidarseg.datasets`` entry point.
+
+    - ``info``: classes, palette, label maps, official splits and the mIoU convention.
+    - ``resolve_root(cfg) -> Path``: the validated data set root (raises DataError).
+    - ``list_scans(cfg, split) -> list[ScanRef]``: the scans of a split, in a stable order.
+    - ``read_scan(ref) -> Scan``: decode and validate one scan (raises DataError).
+    - ``open(cfg, split) -> ScanSource``: items of a split, from the cache when one is fresh.
+    - ``prepare(cfg, splits, workers, progress) -> list[dict]``: build the caches of splits.
+    """
+
+    name: str
+    info: DatasetInfo
+    resolve_root: Callable[[Any], Path]
+    list_scans: Callable[[Any, str], list[ScanRef]]
+    read_scan: Callable[[ScanRef], Scan] = field(default=None)  # type: ignore[assignment]
+    open: Callable[[Any, str], ScanSource] = field(default=None)  # type: ignore[assignment]
+    prepare: Callable[..., list[dict[str, Any]]] = field(default=None)  # type: ignore[assignment]
+    api_version: int = API_VERSION
+
+    def __post_init__(self) -> None:
+        from lidarseg_cli.datasets import cache  # local: cache imports this module
+
+        if self.read_scan is None:
+            object.__setattr__(self, "read_scan", read_kitti_scan)
+        if self.open is None:
+            object.__setattr__(self, "open", lambda cfg, split: cache.open_split(self, cfg, split))
+        if self.prepare is None:
+            object.__setattr__(self, "prepare", lambda cfg, **kw: cache.prepare_splits(self, cfg, **kw))
+
+
+# ------------------------------------------------------------------------------------------------
+# SemanticKITTI on-disk format, shared by the synthetic data set
+
+
+def read_kitti_scan(ref: ScanRef) -> Scan:
+    """Read ``.bin`` (float32 x 4) and ``.label`` (uint32) files, validating them; one-line DataError."""
+    try:
+        pbytes = ref.points.read_bytes()
+    except FileNotFoundError:
+        raise DataError(f"scan file {ref.points} does not exist", hint="rerun `lidarseg prepare`") from None
+    except OSError as exc:
+        raise DataError(f"cannot read scan file {ref.points}: {exc.strerror}", hint="check permissions") from None
+    return decode_kitti_scan(ref, pbytes, _read_label_bytes(ref))
+
+
+def _read_label_bytes(ref: ScanRef) -> bytes | None:
+    if ref.label is None:
+        return None
+    try:
+        return ref.label.read_bytes()
+    except FileNotFoundError:
+        raise DataError(
+            f"label file {ref.label} is missing for scan {ref.points.name}",
+            hint="every velodyne/NNNNNN.bin of a labelled sequence needs labels/NNNNNN.label",
+        ) from None
+    except OSError as exc:
+        raise DataError(f"cannot read label file {ref.label}: {exc.strerror}", hint="check permissions") from None
+
+
+def decode_kitti_scan(ref: ScanRef, pbytes: bytes, lbytes: bytes | None) -> Scan:
+    """Decode and validate the bytes of one scan (size, finiteness, label count)."""
+    if len(pbytes) == 0:
+        raise DataError(f"scan file {ref.points} is empty (0 points)", hint="remove it or replace it with a valid scan")
+    if len(pbytes) % 16:
+        raise DataError(
+            f"scan file {ref.points} has {len(pbytes)} bytes, not a multiple of 16 (float32 x, y, z, remission)",
+            hint="the file is truncated or not a SemanticKITTI .bin; re-download or remove it",
+        )
+    points = np.frombuffer(pbytes, dtype=np.float32).reshape(-1, 4)
+    finite = np.isfinite(points)
+    if not finite.all():
+        bad = int((~finite.all(axis=1)).sum())
+        raise DataError(
+            f"scan file {ref.points} has {bad} point(s) with NaN or infinite values",
+            hint="the file is corrupt; re-download it or remove the scan",
+        )
+    digest = hashlib.blake2b(pbytes, digest_size=16)
+    raw = None
+    if lbytes is not None:
+        if len(lbytes) % 4 or len(lbytes) // 4 != points.shape[0]:
+            raise DataError(
+                f"label file {ref.label} has {len(lbytes) / 4:g} labels but scan {ref.points.name} has "
+                f"{points.shape[0]} points",
+                hint="the label file does not belong to this scan or is truncated; re-download it",
+            )
+        raw = np.frombuffer(lbytes, dtype=np.uint32)
+        digest.update(lbytes)
+    return Scan(ref=ref, points=points, raw=raw, digest=digest.hexdigest())
+
+
+def write_kitti_scan(points: np.ndarray, raw: np.ndarray | None, bin_path: Path, label_path: Path | None) -> None:
+    """Write one scan in the SemanticKITTI layout (atomically: temp file + rename)."""
+    _atomic_write(bin_path, np.ascontiguousarray(points, dtype=np.float32).tobytes())
+    if raw is not None and label_path is not None:
+        _atomic_write(label_path, np.ascontiguousarray(raw, dtype=np.uint32).tobytes())
+
+
+def _atomic_write(path: Path, data: bytes) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    tmp.write_bytes(data)
+    os.replace(tmp, path)
+
+
+def make_item(
+    info: DatasetInfo,
+    scan_id: str,
+    path: str,
+    points: np.ndarray,
+    raw: np.ndarray | None,
+    labels: np.ndarray | None = None,
+) -> dict[str, Any]:
+    """The item dict every ScanSource returns (labels mapped to train ids, int64)."""
+    if raw is None:
+        return {"points": points, "labels": None, "instance": None, "scan_id": scan_id, "path": path}
+    if labels is None:
+        labels = info.map_labels(raw)
+    return {
+        "points": points,
+        "labels": labels.astype(np.int64),
+        "instance": (raw >> 16).astype(np.int64),
+        "scan_id": scan_id,
+        "path": path,
+    }
+
+
+def split_sequences(cfg: Any, info: DatasetInfo, split: str) -> list[str]:
+    """The sequences of a split: ``cfg.splits`` when set, else the official ones; UsageError-like DataError."""
+    splits: dict[str, Sequence[str]] = dict(cfg.splits) if cfg.splits else dict(info.default_splits)
+    if split not in splits:
+        raise DataError(
+            f"data set {cfg.name!r} has no split {split!r}",
+            hint=f"known splits: {', '.join(sorted(splits))}; define it in dataset.splits",
+        )
+    return [str(s) for s in splits[split]]

@@ -1,0 +1,523 @@
+"""The HDF5 scan cache: build (parallel, resumable, atomic), validate, and read by scan.
+
+One file per data set and split, ``<cache dir>/<dataset>/<split>-<key>.h5`` (``key`` = digest of the
+source root, sequences and label folder). Layout (``docs/datasets.md``): all scans concatenated in
+``/points`` float32 [P, 4], ``/labels`` uint8 [P] (train ids) and ``/raw_labels`` uint32 [P], indexed
+by ``/offsets`` int64 [S + 1]; per-scan ``/scan_ids``, ``/paths``, ``/counts``, ``/digests`` and
+``/stat`` (size and mtime of the sources, for the fast freshness check).
+
+Building: worker processes read, validate, map and hash scans and each writes a per-scan shard
+(``<cache>.parts/<scan>.npz``, atomically); the parent alone writes the HDF5 file, into a temporary
+file in the same directory that is ``os.replace``-d into place when complete. An interrupted build
+leaves only shards (never a half cache where readers look); a rerun reuses every shard whose sources
+are unchanged. numpy/h5py only.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import io
+import json
+import multiprocessing
+import os
+import shutil
+import sys
+import time
+from collections.abc import Callable, Iterator
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import h5py
+import numpy as np
+
+from lidarseg_cli import __version__
+from lidarseg_cli.datasets.base import DatasetInfo, DatasetSpec, Scan, ScanRef, make_item
+from lidarseg_cli.errors import DataError, LidarsegError
+
+SCHEMA_VERSION = 1
+"""Version of the cache layout; a file with another version is rebuilt by ``prepare``."""
+
+FORMAT = "lidarseg.scan-cache"
+DEFAULT_COMPRESSION = "none"
+"""Chosen by measurement (docs/datasets.md, "Measured"): float xyz barely compresses, reads dominate."""
+
+_DELAY_ENV = "LIDARSEG_TEST_SCAN_DELAY"  # test-only: seconds to sleep per scan, to interrupt a build
+
+
+def cache_root(cache_dir: str | os.PathLike[str] | None = None) -> Path:
+    """Cache directory: explicit argument > ``LIDARSEG_CACHE_DIR`` > platformdirs user cache dir."""
+    if cache_dir:
+        return Path(cache_dir).expanduser()
+    env = os.environ.get("LIDARSEG_CACHE_DIR")
+    if env:
+        return Path(env).expanduser()
+    import platformdirs
+
+    return Path(platformdirs.user_cache_dir("lidarseg"))
+
+
+def cache_path(spec: DatasetSpec, cfg: Any, split: str, refs: list[ScanRef]) -> Path:
+    """Where the cache of one split lives; the key separates roots and sequence selections."""
+    root = spec.resolve_root(cfg).resolve()
+    seqs = sorted({r.scan_id.split("/")[0] for r in refs})
+    key = hashlib.blake2b(f"{root}|{','.join(seqs)}|{cfg.labels}".encode(), digest_size=5).hexdigest()
+    return cache_root(cfg.cache_dir) / spec.name / f"{split}-{key}.h5"
+
+
+def _stat(ref: ScanRef) -> list[int]:
+    p = ref.points.stat()
+    if ref.label is None:
+        return [p.st_size, p.st_mtime_ns, -1, -1]
+    try:
+        lab = ref.label.stat()
+    except FileNotFoundError:
+        return [p.st_size, p.st_mtime_ns, -2, -2]
+    return [p.st_size, p.st_mtime_ns, lab.st_size, lab.st_mtime_ns]
+
+
+# ------------------------------------------------------------------------------------------------
+# validation of existing files
+
+
+@dataclass
+class CacheState:
+    """What an existing cache file is: ``fresh``, ``stale`` (with a reason) — corrupt ones raise."""
+
+    fresh: bool
+    reason: str
+
+
+def open_checked(path: Path) -> h5py.File:
+    """Open a cache file read-only; DataError if it is corrupt, foreign, or of another schema version."""
+    try:
+        f = h5py.File(path, "r")
+    except OSError:
+        raise DataError(
+            f"cache file {path} is corrupt or not an HDF5 file",
+            hint="delete it and rerun `lidarseg prepare` (or pass --rebuild)",
+        ) from None
+    if f.attrs.get("format") != FORMAT:
+        f.close()
+        raise DataError(
+            f"{path} is not a lidarseg scan cache (foreign HDF5 file)",
+            hint="move it out of the cache directory or pass --rebuild to replace it",
+        )
+    version = int(f.attrs.get("schema_version", 0))
+    if version != SCHEMA_VERSION:
+        f.close()
+        raise StaleSchema(version, path)
+    return f
+
+
+class StaleSchema(DataError):
+    """A lidarseg cache of another schema version (``prepare`` rebuilds it; readers refuse it)."""
+
+    def __init__(self, version: int, path: Path) -> None:
+        super().__init__(
+            f"cache file {path} has schema version {version}, this lidarseg reads version {SCHEMA_VERSION}",
+            hint="rebuild it with `lidarseg prepare` (it is rebuilt automatically)",
+        )
+        self.version = version
+
+
+def check_fresh(
+    path: Path, refs: list[ScanRef], info: DatasetInfo, read_scan: Callable[[ScanRef], Scan], deep: bool = True
+) -> CacheState:
+    """Compare a valid cache with its sources: scan list, label map, then size+mtime, then content hash."""
+    with open_checked(path) as f:
+        if f.attrs.get("label_map_hash") != info.label_map_hash():
+            return CacheState(False, "the label mapping changed")
+        ids = [s.decode() if isinstance(s, bytes) else s for s in f["scan_ids"][()]]
+        if ids != [r.scan_id for r in refs]:
+            return CacheState(False, f"the scan list changed ({len(ids)} cached, {len(refs)} on disk)")
+        if bool(f.attrs["labelled"]) != (refs[0].label is not None):
+            return CacheState(False, "the label folder appeared or disappeared")
+        stat = f["stat"][()]
+        digests = [d.decode() for d in f["digests"][()]]
+    changed = [i for i, r in enumerate(refs) if _stat(r) != stat[i].tolist()]
+    if not changed:
+        return CacheState(True, "sources unchanged (size and mtime)")
+    if not deep:
+        return CacheState(False, f"{len(changed)} source file(s) have another size or mtime")
+    for i in changed:
+        try:
+            digest = read_scan(refs[i]).digest
+        except DataError:
+            return CacheState(False, f"scan {refs[i].scan_id} changed and is now invalid")
+        if digest != digests[i]:
+            return CacheState(False, f"scan {refs[i].scan_id} changed")
+    return CacheState(True, f"content unchanged ({len(changed)} file(s) touched)")
+
+
+# ------------------------------------------------------------------------------------------------
+# building
+
+_worker_state: dict[str, Any] = {}
+
+
+def _init_worker(read_scan: Callable[[ScanRef], Scan], lut: np.ndarray, map_hash: str, delay: float) -> None:
+    _worker_state.update(read_scan=read_scan, lut=lut, map_hash=map_hash, delay=delay)
+
+
+def _shard_name(scan_id: str) -> str:
+    return scan_id.replace("/", "_") + ".npz"
+
+
+def _load_shard_meta(path: Path) -> dict[str, Any] | None:
+    try:
+        with np.load(path) as z:
+            return json.loads(bytes(z["meta"]).decode())
+    except Exception:  # a shard that cannot be read is simply redone
+        return None
+
+
+def _shard_scan(ref: ScanRef, parts: Path) -> dict[str, Any]:
+    """Worker task: read + validate + map + hash one scan, write its shard; errors come back as data."""
+    st = _worker_state
+    try:
+        if st["delay"]:
+            time.sleep(st["delay"])
+        stat = _stat(ref)
+        scan = st["read_scan"](ref)
+        meta = {
+            "scan_id": ref.scan_id, "path": str(ref.points), "count": int(scan.points.shape[0]),
+            "digest": scan.digest, "stat": stat, "map_hash": st["map_hash"], "labelled": scan.raw is not None,
+        }  # fmt: skip
+        arrays: dict[str, np.ndarray] = {
+            "points": scan.points,
+            "meta": np.frombuffer(json.dumps(meta).encode(), np.uint8),
+        }
+        if scan.raw is not None:
+            arrays["raw"] = scan.raw
+            arrays["labels"] = st["lut"][scan.raw & 0xFFFF]
+        buf = io.BytesIO()
+        np.savez(buf, **arrays)
+        target = parts / _shard_name(ref.scan_id)
+        tmp = parts / f".{target.name}.tmp{os.getpid()}"
+        tmp.write_bytes(buf.getbuffer())
+        os.replace(tmp, target)
+        return meta
+    except LidarsegError as exc:
+        return {"error": exc.message, "hint": exc.hint, "scan_id": ref.scan_id}
+
+
+def _mp_context() -> multiprocessing.context.BaseContext:
+    # fork is fast, but unsafe once torch (threads) is loaded in the parent: then use spawn.
+    if "torch" in sys.modules or sys.platform == "win32":
+        return multiprocessing.get_context("spawn")
+    return multiprocessing.get_context("fork")
+
+
+def _run(tasks: list[ScanRef], parts: Path, workers: int, init: tuple[Any, ...]) -> Iterator[dict[str, Any]]:
+    """Shard every task, yielding metadata as scans finish (parallel when workers > 1)."""
+    if workers <= 1 or len(tasks) <= 1:
+        _init_worker(*init)
+        for ref in tasks:
+            yield _shard_scan(ref, parts)
+        return
+    pool = ProcessPoolExecutor(max_workers=workers, mp_context=_mp_context(), initializer=_init_worker, initargs=init)
+    try:
+        pending: set[Future[dict[str, Any]]] = set()
+        it = iter(tasks)
+        for ref in it:  # keep a bounded window of work in flight
+            pending.add(pool.submit(_shard_scan, ref, parts))
+            if len(pending) >= workers * 4:
+                break
+        while pending:
+            done, pending = wait(pending, return_when=FIRST_COMPLETED)
+            for fut in done:
+                ref = next(it, None)
+                if ref is not None:
+                    pending.add(pool.submit(_shard_scan, ref, parts))
+                yield fut.result()
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)
+
+
+def _layout(compression: str, total: int, chunk_rows: int) -> tuple[int | None, dict[str, Any]]:
+    """(chunk rows or None for contiguous, h5py filter kwargs) of a compression / chunking choice."""
+    if compression == "none":
+        filters: dict[str, Any] = {}
+    elif compression == "lzf":
+        filters = {"compression": "lzf"}
+    elif compression.startswith("gzip"):
+        filters = {"compression": "gzip", "compression_opts": int(compression[4:] or 1)}
+    else:
+        raise ValueError(f"unknown compression {compression!r} (none, lzf, gzip1..gzip9)")
+    if compression == "none" and chunk_rows <= 0:
+        return None, filters
+    return max(1, min(total, chunk_rows if chunk_rows > 0 else 131072)), filters
+
+
+def write_cache(
+    path: Path,
+    metas: list[dict[str, Any]],
+    parts: Path,
+    attrs: dict[str, Any],
+    *,
+    compression: str = DEFAULT_COMPRESSION,
+    chunk_rows: int = 0,
+) -> None:
+    """Assemble shards into ``path`` via a temporary file in the same directory and ``os.replace``."""
+    counts = np.array([m["count"] for m in metas], dtype=np.int64)
+    offsets = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+    total = int(offsets[-1])
+    labelled = bool(metas[0]["labelled"])
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    try:
+        with h5py.File(tmp, "w") as f:
+
+            def create(name: str, shape: tuple[int, ...], dtype: Any) -> h5py.Dataset:
+                rows, filters = _layout(compression, total, chunk_rows)
+                chunks = None if rows is None else (rows, *shape[1:])
+                return f.create_dataset(name, shape=shape, dtype=dtype, chunks=chunks, **filters)
+
+            dpoints = create("points", (total, 4), np.float32)
+            dlabels = create("labels", (total,), np.uint8) if labelled else None
+            draw = create("raw_labels", (total,), np.uint32) if labelled else None
+            for i, m in enumerate(metas):
+                s, e = int(offsets[i]), int(offsets[i + 1])
+                with np.load(parts / _shard_name(m["scan_id"])) as z:
+                    dpoints[s:e] = z["points"]
+                    if dlabels is not None and draw is not None:
+                        dlabels[s:e] = z["labels"]
+                        draw[s:e] = z["raw"]
+            f["offsets"] = offsets
+            f["counts"] = counts
+            strings = h5py.string_dtype()
+            f.create_dataset("scan_ids", data=np.array([m["scan_id"] for m in metas], dtype=object), dtype=strings)
+            f.create_dataset("paths", data=np.array([m["path"] for m in metas], dtype=object), dtype=strings)
+            f["digests"] = np.array([m["digest"].encode() for m in metas], dtype="S32")
+            f["stat"] = np.array([m["stat"] for m in metas], dtype=np.int64)
+            for k, v in {
+                **attrs,
+                "format": FORMAT,
+                "schema_version": SCHEMA_VERSION,
+                "labelled": labelled,
+                "toolbox_version": __version__,
+                "scans": len(metas),
+                "points": total,
+                "compression": compression,
+                "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+            }.items():
+                f.attrs[k] = v
+        os.replace(tmp, path)
+    finally:
+        with contextlib.suppress(FileNotFoundError):
+            tmp.unlink()
+
+
+ProgressFactory = Callable[[str, int], Any]
+
+
+def build_split_cache(
+    spec: DatasetSpec,
+    cfg: Any,
+    split: str,
+    *,
+    workers: int = 1,
+    rebuild: bool = False,
+    progress: ProgressFactory | None = None,
+    compression: str = DEFAULT_COMPRESSION,
+    chunk_rows: int = 0,
+    log: Callable[[str], None] | None = None,
+) -> dict[str, Any]:
+    """Make the cache of one split current: reuse it, or (re)build it resumably. Returns a summary."""
+    t0 = time.perf_counter()
+    refs = spec.list_scans(cfg, split)
+    path = cache_path(spec, cfg, split, refs)
+    info = spec.info
+    summary: dict[str, Any] = {"dataset": spec.name, "split": split, "path": str(path), "scans": len(refs)}
+    status = "built"
+    if path.exists() and not rebuild:
+        try:
+            state = check_fresh(path, refs, info, spec.read_scan)
+        except StaleSchema as exc:
+            state = CacheState(False, f"schema version {exc.version} is not {SCHEMA_VERSION}")
+        if state.fresh:
+            with h5py.File(path, "r") as f:
+                summary["points"] = int(f.attrs["points"])
+            summary.update(
+                status="reused",
+                reason=state.reason,
+                seconds=time.perf_counter() - t0,
+                bytes=path.stat().st_size,
+                resumed_scans=0,
+            )
+            return summary
+        status = "rebuilt"
+        summary["reason"] = state.reason
+        if log:
+            log(f"{spec.name} {split}: rebuilding {path} ({state.reason})")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    parts = path.with_name(path.name + ".parts")
+    parts.mkdir(exist_ok=True)
+    map_hash = info.label_map_hash()
+    metas: dict[str, dict[str, Any]] = {}
+    todo: list[ScanRef] = []
+    for ref in refs:  # resume: keep shards whose sources are unchanged
+        shard = parts / _shard_name(ref.scan_id)
+        meta = _load_shard_meta(shard) if shard.exists() else None
+        if meta and meta["stat"] == _stat(ref) and meta["map_hash"] == map_hash:
+            metas[ref.scan_id] = meta
+        else:
+            todo.append(ref)
+    resumed = len(metas)
+    if resumed and log:
+        log(f"{spec.name} {split}: resuming, {resumed} of {len(refs)} scans already done")
+    delay = float(os.environ.get(_DELAY_ENV, "0") or 0)
+    bar = progress(f"{spec.name} {split}", len(refs)) if progress else None
+    try:
+        if bar:
+            bar.advance(resumed)
+        for meta in _run(todo, parts, workers, (spec.read_scan, info.raw_to_train, map_hash, delay)):
+            if "error" in meta:
+                raise DataError(meta["error"], hint=meta["hint"])
+            metas[meta["scan_id"]] = meta
+            if bar:
+                bar.advance(1)
+    finally:
+        if bar:
+            bar.close()
+    ordered = [metas[r.scan_id] for r in refs]
+    attrs = {
+        "dataset": spec.name, "split": split, "label_map_hash": map_hash, "labels_kind": cfg.labels,
+        "source_root": str(spec.resolve_root(cfg).resolve()),
+        "sequences": json.dumps(sorted({r.scan_id.split("/")[0] for r in refs})),
+    }  # fmt: skip
+    write_cache(path, ordered, parts, attrs, compression=compression, chunk_rows=chunk_rows)
+    shutil.rmtree(parts, ignore_errors=True)
+    summary.update(
+        status=status,
+        points=int(sum(m["count"] for m in ordered)),
+        seconds=time.perf_counter() - t0,
+        bytes=path.stat().st_size,
+        resumed_scans=resumed,
+    )
+    return summary
+
+
+def prepare_splits(
+    spec: DatasetSpec,
+    cfg: Any,
+    *,
+    splits: list[str] | None = None,
+    workers: int = 1,
+    rebuild: bool = False,
+    progress: ProgressFactory | None = None,
+    log: Callable[[str], None] | None = None,
+    **kw: Any,
+) -> list[dict[str, Any]]:
+    """Build (or reuse) the caches of the given splits (default: every configured split)."""
+    names = splits or list(cfg.splits or spec.info.default_splits)
+    return [
+        build_split_cache(spec, cfg, s, workers=workers, rebuild=rebuild, progress=progress, log=log, **kw)
+        for s in names
+    ]
+
+
+# ------------------------------------------------------------------------------------------------
+# reading
+
+
+class CacheSource:
+    """Scan items of one split read from its cache file; opens the file lazily, once per process."""
+
+    def __init__(self, path: Path, info: DatasetInfo, split: str) -> None:
+        self.path = Path(path)
+        self.info = info
+        self.split = split
+        with open_checked(self.path) as f:
+            self.offsets = f["offsets"][()]
+            self._ids = [s.decode() if isinstance(s, bytes) else s for s in f["scan_ids"][()]]
+            self._paths = [s.decode() if isinstance(s, bytes) else s for s in f["paths"][()]]
+            self.labelled = bool(f.attrs["labelled"])
+        self._pid: int | None = None
+        self._h5: h5py.File | None = None
+        self._dsets: tuple[Any, ...] = ()
+        self._inherited: list[h5py.File] = []
+
+    def __len__(self) -> int:
+        return len(self._ids)
+
+    def scan_ids(self) -> list[str]:
+        return list(self._ids)
+
+    def _handles(self) -> tuple[Any, ...]:
+        if self._pid != os.getpid():  # first use in this process (e.g. a fresh data-loader worker)
+            if self._h5 is not None:
+                self._inherited.append(self._h5)  # never close/use a handle inherited across fork
+            self._h5 = h5py.File(self.path, "r")
+            f = self._h5
+            self._dsets = (
+                f["points"],
+                f["labels"] if self.labelled else None,
+                f["raw_labels"] if self.labelled else None,
+            )
+            self._pid = os.getpid()
+        return self._dsets
+
+    def __getitem__(self, index: int) -> dict[str, Any]:
+        if not -len(self) <= index < len(self):
+            raise IndexError(index)
+        index %= len(self)
+        points, labels, raw = self._handles()
+        s, e = int(self.offsets[index]), int(self.offsets[index + 1])
+        pts = np.empty((e - s, 4), dtype=np.float32)
+        points.read_direct(pts, np.s_[s:e])
+        if raw is None:
+            return make_item(self.info, self._ids[index], self._paths[index], pts, None)
+        return make_item(self.info, self._ids[index], self._paths[index], pts, raw[s:e], labels[s:e])
+
+    def __getstate__(self) -> dict[str, Any]:
+        state = dict(self.__dict__)
+        state.update(_h5=None, _pid=None, _dsets=(), _inherited=[])
+        return state
+
+    def close(self) -> None:
+        if self._h5 is not None and self._pid == os.getpid():
+            self._h5.close()
+        self._h5, self._pid, self._dsets = None, None, ()
+
+
+class RawSource:
+    """Scan items read straight from the data set's files (no cache): same items as :class:`CacheSource`."""
+
+    def __init__(self, spec: DatasetSpec, refs: list[ScanRef], split: str) -> None:
+        self.read_scan = spec.read_scan  # a module-level function: picklable for spawned workers
+        self.info = spec.info
+        self.refs = refs
+        self.split = split
+        self.labelled = bool(refs) and refs[0].label is not None
+
+    def __len__(self) -> int:
+        return len(self.refs)
+
+    def scan_ids(self) -> list[str]:
+        return [r.scan_id for r in self.refs]
+
+    def __getitem__(self, index: int) -> dict[str, Any]:
+        ref = self.refs[index]
+        scan = self.read_scan(ref)
+        raw = None if scan.raw is None else scan.raw.copy()
+        return make_item(self.info, ref.scan_id, str(ref.points), scan.points.copy(), raw)
+
+
+def open_split(spec: DatasetSpec, cfg: Any, split: str) -> CacheSource | RawSource:
+    """A split's items: from its cache when ``cfg.cache`` and the cache is fresh, else from the raw files."""
+    refs = spec.list_scans(cfg, split)
+    if cfg.cache:
+        path = cache_path(spec, cfg, split, refs)
+        if path.exists():
+            state = check_fresh(path, refs, spec.info, spec.read_scan, deep=False)
+            if state.fresh:
+                return CacheSource(path, spec.info, split)
+            print(
+                f"lidarseg: warning: cache {path} is stale ({state.reason}); reading raw files "
+                f"(run `lidarseg prepare {spec.name}` to rebuild it)",
+                file=sys.stderr,
+            )
+    return RawSource(spec, refs, split)

@@ -1,0 +1,157 @@
+"""SemanticKITTI: the official ``sequences/SS/{velodyne,labels}`` layout, splits, label maps, colours.
+
+Raw label words are uint32: semantic id = ``v & 0xFFFF``, instance id = ``v >> 16`` (SPEC §3). The 19
+evaluated classes get train ids 0..18; ignored and unknown raw ids map to 255. numpy-only module.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from lidarseg_cli.datasets.base import IGNORE_INDEX, DatasetInfo, DatasetSpec, ScanRef, split_sequences
+from lidarseg_cli.errors import DataError
+
+CLASS_NAMES: tuple[str, ...] = (
+    "car", "bicycle", "motorcycle", "truck", "other-vehicle", "person", "bicyclist", "motorcyclist",
+    "road", "parking", "sidewalk", "other-ground", "building", "fence", "vegetation", "trunk",
+    "terrain", "pole", "traffic-sign",
+)  # fmt: skip
+
+RAW_IDS: dict[int, tuple[int, ...]] = {
+    0: (10, 252), 1: (11,), 2: (15,), 3: (18, 258), 4: (13, 16, 20, 256, 257, 259), 5: (30, 254),
+    6: (31, 253), 7: (32, 255), 8: (40, 60), 9: (44,), 10: (48,), 11: (49,), 12: (50,), 13: (51,),
+    14: (70,), 15: (71,), 16: (72,), 17: (80,), 18: (81,),
+}  # fmt: skip
+"""Train id -> the raw ids that map to it (moving classes 252..259 to their static class)."""
+
+IGNORED_RAW_IDS: tuple[int, ...] = (0, 1, 52, 99)
+"""Raw ids that exist in the devkit but are not evaluated (unlabelled, outlier, other-structure, other-object)."""
+
+INVERSE_MAP: tuple[int, ...] = (10, 11, 15, 18, 20, 30, 31, 32, 40, 44, 48, 49, 50, 51, 70, 71, 72, 80, 81)
+"""Official train id -> raw id map for predictions (the evaluator reads raw ids)."""
+
+PALETTE_RGB: tuple[tuple[int, int, int], ...] = (
+    (100, 150, 245), (100, 230, 245), (30, 60, 150), (80, 30, 180), (0, 0, 255), (255, 30, 30),
+    (255, 40, 200), (150, 30, 90), (255, 0, 255), (255, 150, 255), (75, 0, 75), (175, 0, 75),
+    (255, 200, 0), (255, 120, 50), (0, 175, 0), (135, 60, 0), (150, 240, 80), (255, 240, 150),
+    (255, 0, 0),
+)  # fmt: skip
+"""Official devkit ``color_map`` (BGR in semantic-kitti.yaml) of each class's inverse-map raw id, as RGB."""
+
+OFFICIAL_SPLITS: dict[str, tuple[str, ...]] = {
+    "train": ("00", "01", "02", "03", "04", "05", "06", "07", "09", "10"),
+    "val": ("08",),
+    "test": tuple(f"{i:02d}" for i in range(11, 22)),
+}
+
+
+def _raw_to_train_lut() -> np.ndarray:
+    lut = np.full(1 << 16, IGNORE_INDEX, dtype=np.uint8)
+    for train_id, raws in RAW_IDS.items():
+        lut[list(raws)] = train_id
+    return lut
+
+
+INFO = DatasetInfo(
+    name="semantickitti",
+    class_names=CLASS_NAMES,
+    palette=np.array(PALETTE_RGB, dtype=np.uint8),
+    ignore_index=IGNORE_INDEX,
+    raw_to_train=_raw_to_train_lut(),
+    train_to_raw=np.array(INVERSE_MAP, dtype=np.int64),
+    default_splits=OFFICIAL_SPLITS,
+    miou_convention="semantickitti",
+    unlabelled_splits=("test",),
+)
+for _arr in (INFO.palette, INFO.raw_to_train, INFO.train_to_raw):
+    _arr.setflags(write=False)
+
+
+def check_root(root: Path, name: str = "semantickitti") -> Path:
+    """Validate a SemanticKITTI root (the directory that contains ``sequences/``); one-line DataError."""
+    root = root.expanduser()
+    if not root.exists():
+        raise DataError(
+            f"{name} root {root} does not exist", hint="pass --root DIR, the folder that contains sequences/"
+        )
+    if not root.is_dir():
+        raise DataError(f"{name} root {root} is not a directory", hint="pass the folder that contains sequences/")
+    if (root / "sequences").is_dir():
+        return root
+    if (root / "velodyne").is_dir():
+        raise DataError(
+            f"{name} root {root} is a single sequence directory, not the data set root",
+            hint=f"pass {root.parent.parent if root.parent.name == 'sequences' else root.parent}, "
+            "the folder that contains sequences/",
+        )
+    if root.name == "sequences" and any(p.is_dir() and (p / "velodyne").is_dir() for p in root.iterdir()):
+        raise DataError(f"{name} root {root} is the sequences/ folder itself", hint=f"pass its parent {root.parent}")
+    found = ", ".join(sorted(p.name for p in root.iterdir())[:6]) or "nothing"
+    raise DataError(
+        f"{name} root {root} has no sequences/ directory (found: {found})",
+        hint="expected ROOT/sequences/SS/velodyne/NNNNNN.bin, the official layout",
+    )
+
+
+def resolve_root(cfg: Any) -> Path:
+    """The configured root, validated; SemanticKITTI has no default location."""
+    if cfg.root is None:
+        raise DataError(
+            "no SemanticKITTI root configured",
+            hint="pass --root DIR (the folder that contains sequences/) or set dataset.root",
+        )
+    return check_root(Path(cfg.root))
+
+
+def list_kitti_scans(
+    root: Path, sequences: list[str], labels: str = "labels", name: str = "semantickitti", split: str = ""
+) -> list[ScanRef]:
+    """Scans of the given sequences in order; a sequence without a labels folder is unlabelled."""
+    refs: list[ScanRef] = []
+    labelled: dict[str, bool] = {}
+    for seq in sequences:
+        seq_dir = root / "sequences" / seq
+        if not seq_dir.is_dir():
+            have = sorted(p.name for p in (root / "sequences").iterdir() if p.is_dir())
+            raise DataError(
+                f"sequence {seq} of split {split or '?'} is missing: {seq_dir} does not exist",
+                hint=f"available sequences: {', '.join(have) or 'none'}; set dataset.splits (or --sequences) "
+                "to the sequences you have",
+            )
+        vel = seq_dir / "velodyne"
+        if not vel.is_dir():
+            found = ", ".join(sorted(p.name for p in seq_dir.iterdir())[:6]) or "nothing"
+            raise DataError(
+                f"sequence directory {seq_dir} has no velodyne/ folder (found: {found})",
+                hint="the scans must be in sequences/SS/velodyne/NNNNNN.bin",
+            )
+        lab = seq_dir / labels
+        labelled[seq] = lab.is_dir()
+        names = sorted(e.name for e in os.scandir(vel) if e.name.endswith(".bin") and e.is_file())
+        if not names:
+            raise DataError(f"{vel} contains no .bin scans", hint="check the download or the split's sequences")
+        for fname in names:
+            stem = fname[:-4]
+            refs.append(ScanRef(f"{seq}/{stem}", vel / fname, lab / f"{stem}.label" if labelled[seq] else None))
+    if len(set(labelled.values())) > 1:
+        missing = [s for s, v in labelled.items() if not v]
+        raise DataError(
+            f"split {split or '?'} mixes labelled and unlabelled sequences: {', '.join(missing)} have no {labels}/ "
+            f"folder under {root / 'sequences'}",
+            hint=f"add the {labels}/ folders or move those sequences to an unlabelled split",
+        )
+    return refs
+
+
+def list_scans(cfg: Any, split: str) -> list[ScanRef]:
+    """The scans of a split of the SemanticKITTI data set configured by ``cfg``."""
+    root = resolve_root(cfg)
+    return list_kitti_scans(root, split_sequences(cfg, INFO, split), cfg.labels, "semantickitti", split)
+
+
+dataset = DatasetSpec(name="semantickitti", info=INFO, resolve_root=resolve_root, list_scans=list_scans)
+"""The ``semantickitti`` dataset plugin."""
