@@ -17,7 +17,6 @@ import sys
 import time
 from collections.abc import Callable, Sequence
 from contextlib import nullcontext
-from importlib.metadata import entry_points
 from pathlib import Path
 from typing import Any
 
@@ -43,14 +42,9 @@ OPS: dict[str, dict[str, Any]] = {
 
 def load_backend(name: str) -> SparseBackend:
     """The backend registered under ``name`` in the ``lidarseg.backends`` entry-point group."""
-    if name == "native":
-        from lidarseg_cli.backends.native import backend
+    from lidarseg_cli.plugins import PluginRegistry
 
-        return backend
-    for ep in entry_points(group="lidarseg.backends"):
-        if ep.name == name:
-            return ep.load()  # type: ignore[no-any-return]
-    raise BackendError(f"unknown sparse backend '{name}'", hint="see `lidarseg backends` for the installed ones")
+    return PluginRegistry().load("backends", name)  # type: ignore[no-any-return]
 
 
 def _cpu_model() -> str:
