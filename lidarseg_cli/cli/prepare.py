@@ -111,6 +111,13 @@ def _report(dataset: str, root: str, results: list[dict[str, Any]], as_json: boo
             what += f"  {r['seconds']:.1f} s ({rate:.1f} scans/s"
             what += f", {r['resumed_scans']} resumed)" if r.get("resumed_scans") else ")"
         typer.echo(f"{what}  {r['path']}")
+        stats = r.get("label_stats")
+        if stats and stats.get("labelled"):
+            typer.echo(
+                f"        {r['split']:<6} {stats['kind']}: {stats['scribbled_fraction']:.2%} of points labelled "
+                f"({stats['scribbled_points']:,}), {stats['trainable_fraction']:.2%} in evaluated classes "
+                f"({stats['trainable_points']:,}); the rest is ignored (255)"
+            )
 
 
 def _run(
@@ -241,3 +248,97 @@ def synthetic(
     )  # fmt: skip
     extra = {"synthetic": {"train_scans": scans, "val_scans": val_scans, "test_scans": test_scans, "seed": seed}}
     _run("synthetic", cfg, None, workers, rebuild, compression, as_json, extra)
+
+
+def _split_scopes(splits: list[str], scopes: list[str], what: str) -> dict[str, list[str]]:
+    """``--split S --<what> a,b`` pairs -> {split: [a, b]}; UsageError when the counts differ."""
+    if scopes and len(scopes) != len(splits):
+        raise UsageError(
+            f"{len(scopes)} --{what} for {len(splits)} --split",
+            hint=f"give one --{what} per --split, e.g. --split train --{what} A,B --split val --{what} C",
+        )
+    return {s: [q.strip() for q in v.split(",") if q.strip()] for s, v in zip(splits, scopes, strict=True)}
+
+
+@app.command("nuscenes")
+def nuscenes(
+    root: Annotated[
+        Path, typer.Option("--root", "-r", help="nuScenes dataroot: the folder with samples/, lidarseg/ and v1.0-*/.")
+    ],
+    version: Annotated[
+        str, typer.Option("--version", help="Release folder: v1.0-trainval, v1.0-test or v1.0-mini.")
+    ] = "v1.0-trainval",
+    split: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--split",
+            "-s",
+            help="Split to cache (repeatable; default: the release's official splits — train/val, test, or "
+            "mini_train/mini_val).",
+        ),
+    ] = None,
+    scenes: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--scenes",
+            help="Comma-separated scene names of the --split at the same position, e.g. --split tiny "
+            "--scenes scene-0061,scene-0103 (default: the official scenes).",
+        ),
+    ] = None,
+    cache_dir: CacheDirOption = None,
+    workers: WorkersOption = 0,
+    rebuild: RebuildOption = False,
+    compression: CompressionOption = "none",
+    as_json: JsonOption = False,
+) -> None:
+    """Read the key-frame LIDAR_TOP scans of nuScenes-lidarseg splits once and cache them in HDF5.
+
+    Reads the official JSON tables directly (no devkit needed); each cached scan keeps its
+    sample_data token (scan id ``scene-NNNN/<token>``), which submissions are keyed by.
+    """
+    from lidarseg_cli.config.schema import DatasetConfig
+
+    splits = list(split or [])
+    custom = _split_scopes(splits, list(scenes or []), "scenes")
+    cfg = DatasetConfig(
+        name="nuscenes", root=str(root), version=version, splits=custom,
+        cache_dir=str(cache_dir) if cache_dir else None,
+    )  # fmt: skip
+    _run("nuscenes", cfg, splits or None, workers, rebuild, compression, as_json, {"version": version})
+
+
+@app.command("scribblekitti")
+def scribblekitti(
+    root: Annotated[
+        Path,
+        typer.Option(
+            "--root", "-r", help="SemanticKITTI root whose training sequences also have scribbles/ (ScribbleKITTI)."
+        ),
+    ],
+    split: Annotated[
+        list[str] | None,
+        typer.Option("--split", "-s", help="Split to cache (repeatable; default: train, val and test)."),
+    ] = None,
+    sequences: Annotated[
+        list[str] | None,
+        typer.Option("--sequences", help="Comma-separated sequences of the --split at the same position."),
+    ] = None,
+    cache_dir: CacheDirOption = None,
+    workers: WorkersOption = 0,
+    rebuild: RebuildOption = False,
+    compression: CompressionOption = "none",
+    as_json: JsonOption = False,
+) -> None:
+    """Cache ScribbleKITTI: training splits read scribbles/, the others the full labels/ (val = 08).
+
+    Prints (and puts in --json, as ``label_stats``) each split's labelled fraction: scribbled points
+    and points in evaluated classes; unscribbled points are ignore (255) and give no loss.
+    """
+    from lidarseg_cli.config.schema import DatasetConfig
+
+    splits = list(split or [])
+    custom = _split_scopes(splits, list(sequences or []), "sequences")
+    cfg = DatasetConfig(
+        name="scribblekitti", root=str(root), splits=custom, cache_dir=str(cache_dir) if cache_dir else None
+    )
+    _run("scribblekitti", cfg, splits or None, workers, rebuild, compression, as_json)

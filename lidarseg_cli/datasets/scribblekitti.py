@@ -1,0 +1,106 @@
+"""ScribbleKITTI: SemanticKITTI scans, weak (scribble) labels for training, full labels for validation.
+
+Layout (SPEC §3): the SemanticKITTI tree plus ``sequences/SS/scribbles/NNNNNN.label`` for the training
+sequences (uint32 raw ids, 0 = unscribbled, about 8 % of points labelled). Training splits (``train``
+and any split whose name starts with ``train``) read ``scribbles/``; every other split reads the full
+``labels/`` (val = sequence 08, scored with the SemanticKITTI protocol). Unscribbled points map to
+ignore (255) and so add nothing to the loss. Classes, colours and label maps are SemanticKITTI's.
+numpy/h5py only.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import h5py
+import numpy as np
+
+from lidarseg_cli.datasets import semantickitti
+from lidarseg_cli.datasets.base import DatasetSpec, ScanRef, split_sequences
+from lidarseg_cli.errors import DataError
+
+INFO = dataclasses.replace(semantickitti.INFO, name="scribblekitti")
+SCRIBBLES = "scribbles"
+
+
+def is_scribble_split(split: str) -> bool:
+    """Whether a split trains on scribbles (``train``, ``train_*``) rather than full labels."""
+    return split == "train" or split.startswith("train")
+
+
+def split_config(cfg: Any, split: str) -> Any:
+    """``cfg`` with ``labels`` set to the label folder this split reads (scribbles or labels)."""
+    labels = SCRIBBLES if is_scribble_split(split) else "labels"
+    if getattr(cfg, "labels", None) == labels:
+        return cfg
+    if hasattr(cfg, "model_copy"):
+        return cfg.model_copy(update={"labels": labels})
+    return dataclasses.replace(cfg, labels=labels)
+
+
+def list_scans(cfg: Any, split: str) -> list[ScanRef]:
+    """The scans of a split; a training split without ``scribbles/`` folders is an error, not unlabelled."""
+    root = semantickitti.resolve_root(cfg)
+    scfg = split_config(cfg, split)
+    refs = semantickitti.list_kitti_scans(root, split_sequences(cfg, INFO, split), scfg.labels, INFO.name, split)
+    if is_scribble_split(split) and refs and refs[0].label is None:
+        seq = refs[0].scan_id.split("/")[0]
+        raise DataError(
+            f"ScribbleKITTI training sequence {seq} has no scribbles/ folder under {root / 'sequences' / seq}",
+            hint="download the ScribbleKITTI scribbles and extract them into ROOT/sequences/SS/scribbles/",
+        )
+    return refs
+
+
+def open_split(cfg: Any, split: str) -> Any:
+    from lidarseg_cli.datasets import cache
+
+    return cache.open_split(dataset, split_config(cfg, split), split)
+
+
+def label_statistics(path: str, chunk: int = 1 << 24) -> dict[str, Any]:
+    """Labelled-point statistics of a cache file: points, scribbled (raw id != 0) and evaluated (train id != 255)."""
+    with h5py.File(path, "r") as f:
+        total = int(f.attrs["points"])
+        if not bool(f.attrs["labelled"]):
+            return {"points": total, "labelled": False}
+        scribbled = evaluated = 0
+        for s in range(0, total, chunk):
+            raw = f["raw_labels"][s : s + chunk]
+            scribbled += int(np.count_nonzero(raw & 0xFFFF))
+            evaluated += int(np.count_nonzero(f["labels"][s : s + chunk] != INFO.ignore_index))
+    return {
+        "points": total,
+        "labelled": True,
+        "scribbled_points": scribbled,
+        "scribbled_fraction": scribbled / total if total else 0.0,
+        "trainable_points": evaluated,
+        "trainable_fraction": evaluated / total if total else 0.0,
+    }
+
+
+def prepare(cfg: Any, *, splits: list[str] | None = None, **kw: Any) -> list[dict[str, Any]]:
+    """Build the split caches (scribbles for training splits) and add each split's labelled fraction."""
+    from lidarseg_cli.datasets import cache
+
+    names = splits or list(cfg.splits or INFO.default_splits)
+    results = []
+    for split in names:
+        summary = cache.build_split_cache(dataset, split_config(cfg, split), split, **kw)
+        stats = label_statistics(summary["path"])
+        stats["kind"] = SCRIBBLES if is_scribble_split(split) else "labels"
+        summary["label_stats"] = stats
+        results.append(summary)
+    return results
+
+
+dataset = DatasetSpec(
+    name="scribblekitti",
+    info=INFO,
+    resolve_root=semantickitti.resolve_root,
+    list_scans=list_scans,
+    open=open_split,
+    prepare=prepare,
+)
+"""The ``scribblekitti`` dataset plugin."""
