@@ -1,0 +1,1 @@
+"""The training and evaluation engine: devices, checkpoints, the training loop and evaluation."""

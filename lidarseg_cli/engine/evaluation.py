@@ -1,0 +1,66 @@
+"""Evaluation: per-point predictions of a model and the confusion matrix over a whole split."""
+
+from __future__ import annotations
+
+import contextlib
+from collections.abc import Callable, Iterable
+from typing import Any
+
+import torch
+from torch import nn
+
+from lidarseg_cli.data.batch import PointBatch
+from lidarseg_cli.engine.device import amp_dtype
+from lidarseg_cli.metrics.confusion import ConfusionMatrix
+
+
+def autocast(device: torch.device, enabled: bool) -> contextlib.AbstractContextManager[Any]:
+    """bfloat16 autocast on CPU, float16 on CUDA, or nothing."""
+    if not enabled:
+        return contextlib.nullcontext()
+    return torch.autocast(device_type=device.type, dtype=amp_dtype(device))
+
+
+def forward_logits(model: nn.Module, batch: PointBatch, device: torch.device, amp: bool = False) -> torch.Tensor:
+    """Logits ``[N, C']`` for every point of ``batch`` (float32), in eval mode, without gradients."""
+    model.eval()
+    with torch.inference_mode(), autocast(device, amp):
+        logits = model(batch.to(device))
+    if logits.ndim != 2 or logits.shape[0] != batch.points.shape[0]:
+        raise RuntimeError(
+            f"the model returned logits of shape {tuple(logits.shape)} for {batch.points.shape[0]} points"
+        )
+    return logits.float()
+
+
+def predict(model: nn.Module, batch: PointBatch, device: torch.device, amp: bool = False) -> torch.Tensor:
+    """Train-id prediction ``[N]`` (int64, on CPU) of every point; may be ``>= C`` for an ignore logit."""
+    return forward_logits(model, batch, device, amp).argmax(dim=1).cpu()
+
+
+def confusion_over(
+    model: nn.Module,
+    batches: Iterable[PointBatch],
+    *,
+    num_classes: int,
+    ignore_index: int,
+    device: torch.device,
+    amp: bool = False,
+    on_batch: Callable[[PointBatch, torch.Tensor], None] | None = None,
+) -> ConfusionMatrix:
+    """Accumulate the confusion matrix of ``model`` over all points of ``batches``."""
+    confusion = ConfusionMatrix(num_classes, ignore_index)
+    was_training = model.training
+    try:
+        for batch in batches:
+            if batch.labels is None:
+                from lidarseg_cli.errors import DataError
+
+                raise DataError("evaluation needs labels, but this split has none", hint="pick a labelled split")
+            pred = predict(model, batch, device, amp)
+            confusion.update(pred, batch.labels)
+            if on_batch is not None:
+                on_batch(batch, pred)
+    finally:
+        model.train(was_training)
+    return confusion

@@ -1,0 +1,106 @@
+"""Rebuild a trained model from a checkpoint for ``eval`` and ``infer``."""
+
+from __future__ import annotations
+
+import copy
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import nn
+
+from lidarseg_cli.backends.base import WEIGHT_LAYOUT
+from lidarseg_cli.config.presets import parse_override, validate
+from lidarseg_cli.config.schema import RunConfig
+from lidarseg_cli.engine import checkpoint as ckpt
+from lidarseg_cli.engine.build import LabelSpace, build_model
+from lidarseg_cli.engine.device import load_backend, resolve_device
+from lidarseg_cli.errors import ConfigError, DataError, UsageError
+
+
+@dataclass
+class Restored:
+    """A checkpoint's model ready for inference, with its configuration and label space."""
+
+    path: Path
+    sha256: str
+    config: RunConfig
+    labels: LabelSpace
+    model: nn.Module
+    device: torch.device
+    backend_name: str
+    step: int
+
+
+def apply_overrides(table: dict[str, Any], overrides: list[str], origin: str) -> RunConfig:
+    """``--set`` overrides applied to a stored config dump, then validated."""
+    table = copy.deepcopy(table)
+    for text in overrides:
+        path, value = parse_override(text)
+        node = table
+        for part in path[:-1]:
+            child = node.setdefault(part, {})
+            if not isinstance(child, dict):
+                raise ConfigError(f"override {text!r}: {part!r} is not a section", hint="check the dotted key")
+            node = child
+        node[path[-1]] = value
+    return validate(table, origin)
+
+
+def refuse_tta(tta: bool) -> None:
+    """Test-time augmentation lands in a later release: refuse instead of pretending."""
+    if tta:
+        raise UsageError(
+            "--tta (test-time augmentation) is not built yet",
+            hint="it lands with the augmentation release; drop --tta for now",
+        )
+
+
+def restore(path: Path, *, overrides: list[str], backend: str | None, device: str, amp: bool = False) -> Restored:
+    """Load ``path``, rebuild its model (on ``backend`` if given) and move it to ``device``."""
+    data = ckpt.load_checkpoint(path)
+    record = ckpt.model_record(data, path)
+    if data.get("weight_layout", WEIGHT_LAYOUT) != WEIGHT_LAYOUT:
+        raise DataError(
+            f"checkpoint {path} stores weights in layout {data.get('weight_layout')!r}, "
+            f"this toolbox reads {WEIGHT_LAYOUT!r}",
+            hint="convert the checkpoint with the lidarseg version that wrote it",
+        )
+    if not isinstance(data.get("config"), dict) or not isinstance(data.get("dataset"), dict):
+        raise DataError(f"checkpoint {path} has no configuration or data set section")
+    config = apply_overrides(data["config"], overrides, f"the configuration stored in {path}")
+    try:
+        labels = LabelSpace.from_dict(data["dataset"])
+    except (KeyError, TypeError, ValueError) as exc:
+        raise DataError(f"checkpoint {path} has a malformed data set section: {exc}") from exc
+    ckpt.check_compatible(
+        data, path, family=config.model.family, variant=config.model.variant, num_classes=labels.num_classes
+    )
+    if config.dataset.name != labels.name:
+        raise ConfigError(
+            f"the checkpoint was trained on {labels.name!r}; dataset.name={config.dataset.name!r} has other classes",
+            hint="evaluate on the data set the model was trained on",
+        )
+    dev = resolve_device(device)
+    backend_name = backend or config.backend.name
+    sparse = load_backend(backend_name, dev, amp=amp) if _needs_backend(config) else None
+    model = build_model(config, labels.num_classes, sparse)
+    ckpt.load_state_dict_checked(model, record["state_dict"], path)
+    model.to(dev).eval()
+    return Restored(
+        path=path,
+        sha256=ckpt.file_sha256(path),
+        config=config,
+        labels=labels,
+        model=model,
+        device=dev,
+        backend_name=backend_name,
+        step=int(data.get("state", {}).get("step", 0)),
+    )
+
+
+def _needs_backend(config: RunConfig) -> bool:
+    from lidarseg_cli.models import get_family
+
+    return get_family(config.model.family).representation == "voxel"

@@ -1,0 +1,141 @@
+"""Checkpoint atomicity, integrity checks and the weights-only refusal of pickled code."""
+
+from __future__ import annotations
+
+import io
+import os
+import pickle
+import random
+import struct
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from lidarseg_cli.engine import checkpoint as ckpt
+from lidarseg_cli.errors import DataError
+
+
+def _payload() -> dict:
+    return {
+        "model": {
+            "family": "tiny",
+            "variant": "mlp",
+            "num_classes": 4,
+            "class_names": ["a", "b", "c", "d"],
+            "state_dict": {"w": torch.arange(6.0).reshape(2, 3)},
+        },
+        "state": {"step": 7, "rng": ckpt.rng_state()},
+    }
+
+
+def test_round_trip(tmp_path: Path) -> None:
+    path = tmp_path / "last.pt"
+    digest = ckpt.save_checkpoint(_payload(), path)
+    assert digest == ckpt.file_sha256(path)
+    data = ckpt.load_checkpoint(path)
+    assert data["format"] == ckpt.FORMAT
+    assert torch.equal(data["model"]["state_dict"]["w"], torch.arange(6.0).reshape(2, 3))
+    assert data["state"]["step"] == 7
+    assert not [p for p in tmp_path.iterdir() if p.name != "last.pt"]  # no temp file left behind
+
+
+def test_rng_state_round_trip() -> None:
+    state = ckpt.rng_state()
+    expected = (torch.rand(3), np.random.rand(3), random.random())
+    torch.rand(5), np.random.rand(5), random.random()
+    ckpt.set_rng_state(state)
+    assert torch.equal(torch.rand(3), expected[0])
+    assert np.array_equal(np.random.rand(3), expected[1])
+    assert random.random() == expected[2]
+
+
+def test_truncated_and_corrupt_files_are_refused(tmp_path: Path) -> None:
+    path = tmp_path / "c.pt"
+    ckpt.save_checkpoint(_payload(), path)
+    data = path.read_bytes()
+    for cut in (len(data) - 1, len(data) - 48, len(data) // 2, 10):
+        torn = tmp_path / f"torn{cut}.pt"
+        torn.write_bytes(data[:cut])
+        with pytest.raises(DataError, match=r"truncated|not a lidarseg checkpoint"):
+            ckpt.load_checkpoint(torn)
+    flipped = bytearray(data)
+    flipped[100] ^= 0xFF
+    (tmp_path / "flip.pt").write_bytes(bytes(flipped))
+    with pytest.raises(DataError, match="checksum"):
+        ckpt.load_checkpoint(tmp_path / "flip.pt")
+
+
+def test_missing_directory_and_foreign_files(tmp_path: Path) -> None:
+    with pytest.raises(DataError, match="does not exist"):
+        ckpt.load_checkpoint(tmp_path / "nope.pt")
+    with pytest.raises(DataError, match="directory"):
+        ckpt.load_checkpoint(tmp_path)
+    (tmp_path / "text.pt").write_text("hello, not a checkpoint at all, long enough to pass the size test" * 2)
+    with pytest.raises(DataError, match="not a lidarseg checkpoint"):
+        ckpt.load_checkpoint(tmp_path / "text.pt")
+    torch.save({"w": torch.zeros(2)}, tmp_path / "plain.pt")  # a plain torch file without trailer
+    with pytest.raises(DataError, match="not a lidarseg checkpoint"):
+        ckpt.load_checkpoint(tmp_path / "plain.pt")
+
+
+class _RunsCode:
+    def __reduce__(self) -> tuple:
+        return (os.system, ("touch pwned",))
+
+
+def test_pickled_code_is_refused_even_with_a_valid_trailer(tmp_path: Path) -> None:
+    buffer = io.BytesIO()
+    torch.save({"format": ckpt.FORMAT, "evil": _RunsCode()}, buffer)
+    data = buffer.getvalue()
+    import hashlib
+
+    trailer = struct.pack("<8sQ32s", ckpt.MAGIC, len(data), hashlib.sha256(data).digest())
+    path = tmp_path / "evil.pt"
+    path.write_bytes(data + trailer)
+    cwd = os.getcwd()
+    os.chdir(tmp_path)
+    try:
+        with pytest.raises(DataError, match="refusing"):
+            ckpt.load_checkpoint(path)
+        with pytest.raises(DataError, match="refusing"):
+            ckpt.load_torch_file_safely(_plain_evil(tmp_path))
+    finally:
+        os.chdir(cwd)
+    assert not (tmp_path / "pwned").exists()
+    assert pickle.dumps(_RunsCode())  # the object really would run code when unpickled unsafely
+
+
+def _plain_evil(tmp_path: Path) -> Path:
+    path = tmp_path / "plain_evil.pt"
+    torch.save({"evil": _RunsCode()}, path)
+    return path
+
+
+def test_model_mismatch_is_a_data_error(tmp_path: Path) -> None:
+    path = tmp_path / "c.pt"
+    ckpt.save_checkpoint(_payload(), path)
+    data = ckpt.load_checkpoint(path)
+    ckpt.check_compatible(data, path, family="tiny", variant="mlp", num_classes=4)
+    with pytest.raises(DataError, match="tiny/mlp model"):
+        ckpt.check_compatible(data, path, family="minkunet", variant="18-w16", num_classes=4)
+    with pytest.raises(DataError, match="4 classes"):
+        ckpt.check_compatible(data, path, family="tiny", variant="mlp", num_classes=19)
+    with pytest.raises(DataError, match="does not fit"):
+        ckpt.load_state_dict_checked(torch.nn.Linear(3, 3), data["model"]["state_dict"], path)
+
+
+def test_a_failed_write_keeps_the_old_file(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    path = tmp_path / "last.pt"
+    ckpt.save_checkpoint(_payload(), path)
+    before = path.read_bytes()
+
+    def boom(*args: object, **kwargs: object) -> None:
+        raise OSError("disk full")
+
+    monkeypatch.setattr(ckpt.os, "fsync", boom)
+    with pytest.raises(OSError, match="disk full"):
+        ckpt.save_checkpoint({"other": 1}, path)
+    assert path.read_bytes() == before
+    assert [p.name for p in tmp_path.iterdir()] == ["last.pt"]
