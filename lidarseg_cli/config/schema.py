@@ -50,6 +50,9 @@ class DatasetConfig(_Section):
         description="split name -> sequences (or scenes); empty = the official splits",
     )
     labels: Literal["labels", "scribbles"] = Field("labels", description="full labels or ScribbleKITTI scribbles")
+    version: str = Field(
+        "v1.0-trainval", min_length=1, description="nuScenes release folder: v1.0-trainval, v1.0-test or v1.0-mini"
+    )
     voxel_size: float = Field(0.05, gt=0, description="voxel edge in metres (voxel models)")
     max_voxels: int | None = Field(None, gt=0, description="cap on voxels per training scan")
     cache: bool = Field(True, description="read through the HDF5 scan cache")
