@@ -38,12 +38,8 @@ def evaluate(
 
     miou_present is always the mean over the classes that occur in truth or prediction.
     """
-    from lidarseg_cli.engine.restore import refuse_tta
-
-    refuse_tta(tta)
-
     from lidarseg_cli.engine.build import build_split, ensure_data
-    from lidarseg_cli.engine.evaluation import confusion_over
+    from lidarseg_cli.engine.evaluation import confusion_over, tta_time_multiple
     from lidarseg_cli.engine.loader import eval_loader
     from lidarseg_cli.engine.restore import restore
     from lidarseg_cli.metrics.confusion import compute_metrics
@@ -59,6 +55,12 @@ def evaluate(
         f"{len(dataset)} scans, device {restored.device}, backend {restored.backend_name}",  # type: ignore[arg-type]
         highlight=False,
     )
+    tta_cfg = config.eval if tta else None
+    tta_stats: dict[str, object] = {}
+    multiple = None
+    if tta_cfg is not None:
+        first = next(iter(eval_loader(dataset, batch_size=config.eval.batch_size)))
+        multiple = tta_time_multiple(restored.model, first, restored.device, amp, tta_cfg)
     started = time.perf_counter()
     confusion = confusion_over(
         restored.model,
@@ -67,6 +69,8 @@ def evaluate(
         ignore_index=labels.ignore_index,
         device=restored.device,
         amp=amp,
+        tta=tta_cfg,
+        stats=tta_stats,
     )
     seconds = time.perf_counter() - started
     metrics = compute_metrics(confusion, labels.convention, labels.class_names)
@@ -90,7 +94,9 @@ def evaluate(
                     "dataset": config.dataset.name,
                     "root": config.dataset.root,
                     "split": split_name,
-                    "tta": False,
+                    "tta": tta,
+                    "tta_views": tta_stats.get("num_views", 1),
+                    "tta_time_multiple": multiple,
                     "checkpoint": str(restored.path),
                     "checkpoint_sha256": restored.sha256,
                     "step": restored.step,

@@ -38,9 +38,6 @@ def infer(
 
     Other .bin files go to OUT/<stem>.label; --format npy writes uint8 train ids; --submission zip packs a zip.
     """
-    from lidarseg_cli.engine.restore import refuse_tta
-
-    refuse_tta(tta)
     if fmt not in FORMATS:
         raise UsageError(f"--format {fmt!r} is not supported", hint=f"use one of: {', '.join(FORMATS)}")
     if submission is not None and submission != "zip":
@@ -80,6 +77,8 @@ def infer(
     if submission is not None and not any(s.sequence is not None for s in scans):
         raise UsageError("a submission needs sequence inputs (…/sequences/SS)", hint="pass sequence folders")
 
+    tta_cfg = restored.config.eval if tta else None
+    tta_stats: dict[str, Any] = {}
     log = stderr()
     outputs: list[dict[str, Any]] = []
     label_files: list[tuple[str, str, Path]] = []
@@ -88,7 +87,7 @@ def infer(
     for i, scan in enumerate(scans, 1):
         item = read_kitti_scan(ScanRef(scan.scan_id, scan.path, None))
         batch = collate([{"points": item.points, "labels": None, "scan_id": scan.scan_id, "path": str(scan.path)}])
-        pred = predict(restored.model, batch, restored.device, amp).numpy()
+        pred = predict(restored.model, batch, restored.device, amp, tta_cfg, tta_stats).numpy()
         target = prediction_path(out, scan, fmt)
         if fmt == "label":
             write_atomic(target, to_raw_labels(pred, labels.train_to_raw or ()).tobytes())

@@ -42,7 +42,7 @@ class DatasetInfo:
     raw_to_train: np.ndarray
     train_to_raw: np.ndarray
     default_splits: dict[str, tuple[str, ...]]
-    miou_convention: Literal["semantickitti", "nuscenes"] = "semantickitti"
+    miou_convention: Literal["semantickitti", "nuscenes", "present"] = "semantickitti"
     unlabelled_splits: tuple[str, ...] = ()
     api_version: int = API_VERSION
 

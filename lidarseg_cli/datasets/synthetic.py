@@ -548,6 +548,7 @@ INFO = replace(
     name="synthetic",
     default_splits={k: (v,) for k, v in SPLIT_SEQUENCES.items()},
     unlabelled_splits=(),
+    miou_convention="present",  # 14 of the 19 classes occur; absent ones are no error of the model
 )
 
 dataset = DatasetSpec(

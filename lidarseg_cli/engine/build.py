@@ -96,6 +96,15 @@ def build_split(cfg: DatasetConfig, split: str) -> Dataset[Any]:
     return build_dataset(cfg, split)
 
 
+def augmented(dataset: Dataset[Any], config: RunConfig) -> Dataset[Any]:
+    """The training split behind the preset's augmentation pipeline (unchanged when there is none)."""
+    if not config.augmentations:
+        return dataset
+    from lidarseg_cli.augmentations import build_augmented
+
+    return build_augmented(dataset, config.augmentations)
+
+
 def model_options(config: RunConfig, backend: Any | None) -> dict[str, Any]:
     """The family options: the preset's, plus voxel size, cap and backend for voxel models."""
     from lidarseg_cli.models import get_family
@@ -124,6 +133,6 @@ def build_parts(config: RunConfig, backend: Any | None, *, with_val: bool = True
     labels = label_space(config.dataset)
     torch.manual_seed(config.train.seed)  # model initialisation is part of the seeded run
     model = build_model(config, labels.num_classes, backend)
-    train_set = build_split(config.dataset, "train")
+    train_set = augmented(build_split(config.dataset, "train"), config)
     val_set = build_split(config.dataset, config.eval.split) if with_val else None
     return RunParts(model=model, labels=labels, train_set=train_set, val_set=val_set)

@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 import contextlib
+import time
 from collections.abc import Callable, Iterable
 from typing import Any
 
 import torch
 from torch import nn
 
+from lidarseg_cli.config.schema import EvalConfig
 from lidarseg_cli.data.batch import PointBatch
 from lidarseg_cli.engine.device import amp_dtype
 from lidarseg_cli.metrics.confusion import ConfusionMatrix
@@ -33,9 +35,37 @@ def forward_logits(model: nn.Module, batch: PointBatch, device: torch.device, am
     return logits.float()
 
 
-def predict(model: nn.Module, batch: PointBatch, device: torch.device, amp: bool = False) -> torch.Tensor:
-    """Train-id prediction ``[N]`` (int64, on CPU) of every point; may be ``>= C`` for an ignore logit."""
-    return forward_logits(model, batch, device, amp).argmax(dim=1).cpu()
+def predict(
+    model: nn.Module,
+    batch: PointBatch,
+    device: torch.device,
+    amp: bool = False,
+    tta: EvalConfig | None = None,
+    stats: dict[str, Any] | None = None,
+) -> torch.Tensor:
+    """Train-id prediction ``[N]`` (int64, on CPU) of every point; may be ``>= C`` for an ignore logit.
+
+    With ``tta`` (the preset's eval section), the per-point softmax is averaged over the test-time
+    augmentation views (:func:`lidarseg_cli.augmentations.tta.predict_tta`) before the argmax.
+    """
+    if tta is None:
+        return forward_logits(model, batch, device, amp).argmax(dim=1).cpu()
+    from lidarseg_cli.augmentations.tta import predict_tta
+
+    model.eval()
+    with autocast(device, amp):
+        probs = predict_tta(model, batch.to(device), tta, stats=stats)
+    return probs.argmax(dim=1).cpu()
+
+
+def tta_time_multiple(model: nn.Module, batch: PointBatch, device: torch.device, amp: bool, tta: EvalConfig) -> float:
+    """How many times longer a TTA prediction of ``batch`` takes than a plain one (measured once)."""
+    started = time.perf_counter()
+    predict(model, batch, device, amp)
+    plain = time.perf_counter() - started
+    started = time.perf_counter()
+    predict(model, batch, device, amp, tta)
+    return (time.perf_counter() - started) / max(plain, 1e-9)
 
 
 def confusion_over(
@@ -47,6 +77,8 @@ def confusion_over(
     device: torch.device,
     amp: bool = False,
     on_batch: Callable[[PointBatch, torch.Tensor], None] | None = None,
+    tta: EvalConfig | None = None,
+    stats: dict[str, Any] | None = None,
 ) -> ConfusionMatrix:
     """Accumulate the confusion matrix of ``model`` over all points of ``batches``."""
     confusion = ConfusionMatrix(num_classes, ignore_index)
@@ -57,7 +89,7 @@ def confusion_over(
                 from lidarseg_cli.errors import DataError
 
                 raise DataError("evaluation needs labels, but this split has none", hint="pick a labelled split")
-            pred = predict(model, batch, device, amp)
+            pred = predict(model, batch, device, amp, tta, stats)
             confusion.update(pred, batch.labels)
             if on_batch is not None:
                 on_batch(batch, pred)

@@ -16,7 +16,7 @@ from lidarseg_cli.config.schema import RunConfig
 from lidarseg_cli.engine import checkpoint as ckpt
 from lidarseg_cli.engine.build import LabelSpace, build_model
 from lidarseg_cli.engine.device import load_backend, resolve_device
-from lidarseg_cli.errors import ConfigError, DataError, UsageError
+from lidarseg_cli.errors import ConfigError, DataError
 
 
 @dataclass
@@ -46,15 +46,6 @@ def apply_overrides(table: dict[str, Any], overrides: list[str], origin: str) ->
             node = child
         node[path[-1]] = value
     return validate(table, origin)
-
-
-def refuse_tta(tta: bool) -> None:
-    """Test-time augmentation lands in a later release: refuse instead of pretending."""
-    if tta:
-        raise UsageError(
-            "--tta (test-time augmentation) is not built yet",
-            hint="it lands with the augmentation release; drop --tta for now",
-        )
 
 
 def restore(path: Path, *, overrides: list[str], backend: str | None, device: str, amp: bool = False) -> Restored:

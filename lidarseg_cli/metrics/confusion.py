@@ -12,6 +12,9 @@ mIoU conventions (SPEC §6):
     prediction has IoU 0 (its union is 0 and the devkit divides by ``union + 1e-15``).
 ``nuscenes``
     The nuscenes-devkit: the nan-mean over classes whose union is non-empty.
+``present``
+    The same nan-mean over classes with a non-empty union, for data sets that are no official
+    benchmark and hold only some of the classes (the synthetic scenes have 14 of the 19).
 
 Whatever the convention, ``miou_present`` is the nan-mean over classes with a non-empty union.
 """
@@ -29,7 +32,7 @@ from lidarseg_cli.errors import ConfigError
 if TYPE_CHECKING:
     import torch
 
-CONVENTIONS = ("semantickitti", "nuscenes")
+CONVENTIONS = ("semantickitti", "nuscenes", "present")
 """Known mIoU conventions."""
 
 

@@ -156,9 +156,24 @@ def test_infer_formats_submission_render_and_refusals(
     assert main(["infer", "-c", ckpt, str(SEQ), "-o", str(DATA)]) == 2  # never write into the data set
     assert main(["infer", "-c", ckpt, str(SEQ), "-o", str(SEQ / "predictions")]) == 2
     assert not (SEQ / "predictions").exists()
-    assert main(["infer", "-c", ckpt, str(SEQ), "-o", str(tmp_path / "x"), "--tta"]) == 2
-    assert main(["eval", "-c", ckpt, "--tta"]) == 2
-    assert "not built yet" in capsys.readouterr().err
+
+
+def test_tta_through_eval_and_infer(trained: dict, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    ckpt = str(trained["work"] / "best.pt")
+    views = ["--set", 'eval.tta_flips=["none", "x"]', "--set", "eval.tta_rotations=[0.0, 0.5]", "--set",
+             "eval.tta_scales=[1.0]"]
+    plain = run_json(capsys, ["eval", "-c", ckpt, "--device", "cpu"])
+    ev = run_json(capsys, ["eval", "-c", ckpt, "--device", "cpu", "--tta", *views])
+    assert ev["protocol"]["tta"] is True and ev["protocol"]["tta_views"] == 4
+    assert ev["protocol"]["tta_time_multiple"] > 1.0
+    assert ev["num_points"] == plain["num_points"]
+    assert ev["confusion"] != plain["confusion"], "TTA views must change the prediction"
+    out = tmp_path / "tta"
+    inf = run_json(capsys, ["infer", "-c", ckpt, str(SEQ), "-o", str(out), "--tta", *views, "--device", "cpu"])
+    assert inf["scans"] == 3
+    for bin_file in sorted(SEQ.glob("velodyne/*.bin")):
+        pred = out / "sequences" / "00" / "predictions" / f"{bin_file.stem}.label"
+        assert pred.stat().st_size == bin_file.stat().st_size // 16 * 4
 
 
 def test_checkpoint_errors_through_the_cli(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

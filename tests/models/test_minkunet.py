@@ -163,7 +163,7 @@ def test_unknown_variant_lists_the_valid_ones() -> None:
 
 
 def test_unknown_family_and_bad_options_are_config_errors() -> None:
-    with pytest.raises(ConfigError, match="no lidarseg.models plugin named"):
+    with pytest.raises(ConfigError, match=r"no lidarseg\.models plugin named"):
         create_model("minkynet", "18-w16", num_classes=19)
     with pytest.raises(ConfigError, match="voxel_sise"):
         create_model("minkunet", "18-w16", num_classes=19, voxel_sise=0.1)

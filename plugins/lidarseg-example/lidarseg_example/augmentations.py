@@ -1,4 +1,10 @@
-"""``jitter``: Gaussian noise on the coordinates, clipped; labels and instance ids travel unchanged."""
+"""``jitter``: Gaussian noise on the coordinates, clipped; labels and instance ids travel unchanged.
+
+The augmentation contract (``docs/plugins.md``, *Augmentations*): ``points`` is ``[N, F]`` with
+x, y, z, intensity first; only x, y, z change here and every other column is kept; the inputs are
+not modified; all randomness comes from ``rng``. A mixing transform would also declare
+``mixes = True`` and take a keyword ``other=(points, labels, instance)``.
+"""
 
 from __future__ import annotations
 

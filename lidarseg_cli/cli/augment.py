@@ -1,0 +1,145 @@
+"""``lidarseg augment preview``: before/after bird's-eye views of a preset's augmentations on a real scan."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated, Any
+
+import typer
+
+from lidarseg_cli.cli.options import JsonOption, PresetOption, SetOption
+from lidarseg_cli.cli.output import emit_json, stderr, stdout
+from lidarseg_cli.errors import DataError, UsageError
+
+app = typer.Typer(help="Inspect the training augmentations of a preset.", no_args_is_help=True)
+
+SCHEMA = "lidarseg.augment-preview/1"
+
+
+@app.callback()
+def augment() -> None:
+    """Inspect the training augmentations of a preset."""
+
+
+def _read_scan(path: Path, info: Any) -> Any:
+    """A SemanticKITTI ``.bin`` (labels from ``../labels/NNNNNN.label`` if present) or a nuScenes ``.pcd.bin``."""
+    import numpy as np
+
+    from lidarseg_cli.augmentations.base import Scan
+
+    if not path.is_file():
+        raise DataError(f"scan file {path} does not exist", hint="pass a velodyne/NNNNNN.bin file")
+    data = np.fromfile(path, dtype=np.float32)
+    columns = 5 if path.name.endswith(".pcd.bin") else 4
+    if data.size == 0 or data.size % columns:
+        raise DataError(f"scan file {path} is not float32 x {columns} points", hint="pass a SemanticKITTI .bin")
+    points = np.ascontiguousarray(data.reshape(-1, columns)[:, :4])
+    label_file = path.parent.parent / "labels" / f"{path.stem}.label"
+    if columns == 4 and label_file.is_file():
+        raw = np.fromfile(label_file, dtype=np.uint32)
+        if raw.shape[0] != points.shape[0]:
+            raise DataError(f"label file {label_file} has {raw.shape[0]} labels for {points.shape[0]} points")
+        return Scan(points, info.map_labels(raw).astype(np.int64), (raw >> 16).astype(np.int64))
+    return Scan(points, None, None)
+
+
+def _next_scan(path: Path) -> Path:
+    """The file after ``path`` in its folder (wrapping), else ``path`` itself."""
+    files = sorted(p for p in path.parent.iterdir() if p.suffix == path.suffix)
+    if len(files) < 2 or path not in files:
+        return path
+    return files[(files.index(path) + 1) % len(files)]
+
+
+def _preview_steps(cfg: Any, registry: Any, show_all: bool) -> list[tuple[str, dict[str, Any], Any]]:
+    """(label, params, Step) for each augmentation of the preset (choices of random_choice one by one)."""
+    from lidarseg_cli.augmentations import BUILTIN_AUGMENTATIONS
+    from lidarseg_cli.augmentations.pipeline import Step, build_transform
+
+    out: list[tuple[str, dict[str, Any], Any]] = []
+
+    def add(aug: Any, prefix: str) -> None:
+        if aug.name == "random_choice":
+            for choice in aug.choices:
+                add(choice, f"{prefix}random_choice/")
+            return
+        transform = build_transform(aug.name, aug.params, dataset=cfg.dataset.name, registry=registry)
+        out.append((f"{prefix}{aug.name}", dict(aug.params), Step(aug.name, 1.0, transform)))
+
+    for aug in cfg.augmentations:
+        add(aug, "")
+    if show_all:
+        for name in BUILTIN_AUGMENTATIONS:
+            transform = build_transform(name, {}, dataset=cfg.dataset.name, registry=registry)
+            out.append((f"builtin/{name}", {}, Step(name, 1.0, transform)))
+    return out
+
+
+@app.command("preview")
+def preview(
+    preset: PresetOption,
+    out: Annotated[Path, typer.Option("--out", "-o", help="Directory for the PNG files.")],
+    scan: Annotated[
+        Path | None,
+        typer.Option("--scan", help="Scan file (.bin; labels from ../labels/); default: the preset's train split."),
+    ] = None,
+    other: Annotated[
+        Path | None, typer.Option("--other", help="Second scan for mixing (default: the next scan).")
+    ] = None,
+    show_all: Annotated[bool, typer.Option("--all", help="Also preview every built-in augmentation.")] = False,
+    seed: Annotated[int, typer.Option("--seed", help="Seed of the augmentations' RNG.")] = 0,
+    size: Annotated[int, typer.Option("--size", min=64, max=4096, help="Pixels per panel side (±50 m).")] = 600,
+    overrides: SetOption = None,
+    as_json: JsonOption = False,
+) -> None:
+    """Render before / after bird's-eye views of each augmentation of a preset, points coloured by class
+    and, in a third panel, by source (first scan, second scan, new points)."""
+    from lidarseg_cli.augmentations.preview import preview_step
+    from lidarseg_cli.config.presets import resolve
+    from lidarseg_cli.plugins import PluginRegistry
+
+    registry = PluginRegistry()
+    cfg = resolve(preset, overrides or [], registry).config
+    info = registry.load("datasets", cfg.dataset.name).info
+    if scan is not None:
+        other = other or _next_scan(scan)
+        first, second = _read_scan(scan, info), _read_scan(other, info)
+        first_id, second_id = str(scan), str(other)
+    else:
+        from lidarseg_cli.augmentations.base import Scan
+        from lidarseg_cli.data.loader import build_dataset
+
+        dataset = build_dataset(cfg.dataset, "train")
+        if len(dataset) == 0:
+            raise DataError(f"the train split of {cfg.dataset.name} is empty", hint="pass --scan FILE")
+        items = [dataset[0], dataset[1 % len(dataset)]]
+        first, second = (Scan(it["points"], it.get("labels"), it.get("instance")) for it in items)
+        first_id, second_id = (str(it.get("scan_id")) for it in items)
+    steps = _preview_steps(cfg, registry, show_all)
+    if not steps:
+        raise UsageError(f"preset {preset!r} has no augmentations", hint="pass --all to preview the built-in ones")
+    out.mkdir(parents=True, exist_ok=True)
+    results = []
+    for i, (label, params, step) in enumerate(steps):
+        png = out / f"{i:02d}-{label.replace('/', '-')}.png"
+        result = preview_step(step, params, first, second, info.palette, png, seed + i, size=size)
+        results.append({**result.as_dict(), "name": label})
+        if not as_json:
+            stderr().print(f"wrote {png}")
+    if as_json:
+        emit_json(
+            SCHEMA,
+            {"preset": preset, "scan": first_id, "other": second_id, "seed": seed, "augmentations": results},
+        )
+        return
+    from rich.table import Table
+
+    table = Table(title=f"augmentations of {preset} on {first_id} (second scan {second_id})")
+    for col in ("augmentation", "before", "after", "first", "second", "new", "ignore", "png"):
+        table.add_column(col, overflow="fold")
+    for r in results:
+        table.add_row(
+            r["name"], *(str(r[k]) for k in ("points_before", "points_after", "from_first", "from_second")),
+            str(r["new_points"]), str(r["ignore_after"]), r["png"],
+        )  # fmt: skip
+    stdout().print(table)
