@@ -1,0 +1,1 @@
+"""Model export: ONNX for range-view and BEV models (``lidarseg_cli.export.onnx``)."""

@@ -1,0 +1,352 @@
+"""CENet: a range-view ResNet-34 with multi-scale fusion, auxiliary heads and KNN back-projection.
+
+Shape (SPEC §2): spherical projection to a ``[5, 64, W]`` range image (nearest point wins a pixel,
+CENet normalisation) → stem 5→64→128→128 (3×3 conv-BN-Hardswish) → four ResNet-34 stages
+(3, 4, 6, 3 basic blocks) of 128 channels at strides 1, 2, 2, 2 → the stem output and the four stage
+outputs, bilinearly upsampled to full resolution, concatenated (640) → 3×3 conv-BN-Hardswish 256 →
+128 → 1×1 main head; three 1×1 auxiliary heads on the upsampled outputs of stages 2, 3, 4. Each head
+is trained on the label image (the label of every pixel's winning point) with
+``1.0·CE + 1.5·Lovász + 1.0·boundary``. At inference the main head's pixel labels are propagated to
+every point (occluded ones included) by KNN post-processing (k 7, window 7, σ 1, cutoff 2 m).
+
+Parameters sit in bias-free convolutions followed by affine BatchNorm, plus the biased 1×1 heads:
+6,781,452 trainable parameters with 19 classes, independent of the image size.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from lidarseg_cli.data.batch import IGNORE_INDEX, PointBatch
+from lidarseg_cli.errors import ConfigError
+from lidarseg_cli.models.api import ModelFamily
+from lidarseg_cli.models.knn import knn_votes
+from lidarseg_cli.models.losses import boundary_loss, cross_entropy, lovasz_softmax
+from lidarseg_cli.transforms.projection import range_projection
+
+__all__ = [
+    "CENet",
+    "CENetNetwork",
+    "ConvBNAct",
+    "RangeBatch",
+    "ResidualBlock",
+    "cenet_resnet34",
+    "family",
+    "image_head_loss",
+    "make_stage",
+]
+
+WIDTHS = (512, 1024, 2048)
+STAGE_BLOCKS = (3, 4, 6, 3)
+STAGE_STRIDES = (1, 2, 2, 2)
+
+
+# --------------------------------------------------------------------------------------------------
+# 2D building blocks (shared with FRNet)
+
+
+class ConvBNAct(nn.Sequential):
+    """``k×k`` conv (no bias, same padding) → BN → Hardswish (or no activation)."""
+
+    def __init__(self, in_channels: int, out_channels: int, kernel_size: int = 3, stride: int = 1, act: bool = True):
+        layers: list[nn.Module] = [
+            nn.Conv2d(in_channels, out_channels, kernel_size, stride, padding=kernel_size // 2, bias=False),
+            nn.BatchNorm2d(out_channels),
+        ]
+        if act:
+            layers.append(nn.Hardswish(inplace=True))
+        super().__init__(*layers)
+
+
+class ResidualBlock(nn.Module):
+    """ResNet basic block: 3×3 conv-BN-Hardswish → 3×3 conv-BN, plus the (1×1 conv-BN when strided) shortcut."""
+
+    def __init__(self, in_channels: int, channels: int, stride: int = 1) -> None:
+        super().__init__()
+        self.conv1 = ConvBNAct(in_channels, channels, 3, stride)
+        self.conv2 = ConvBNAct(channels, channels, 3, act=False)
+        self.shortcut = (
+            ConvBNAct(in_channels, channels, 1, stride, act=False)
+            if stride != 1 or in_channels != channels
+            else nn.Identity()
+        )
+        self.act = nn.Hardswish(inplace=True)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.act(self.conv2(self.conv1(x)) + self.shortcut(x))
+
+
+def make_stage(in_channels: int, channels: int, blocks: int, stride: int) -> nn.Sequential:
+    """A ResNet stage: the first block strides (and changes channels), the others keep the shape."""
+    return nn.Sequential(
+        ResidualBlock(in_channels, channels, stride), *(ResidualBlock(channels, channels) for _ in range(blocks - 1))
+    )
+
+
+def upsample_to(x: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
+    """Bilinear (align_corners) upsampling to ``size``; identity when already there."""
+    if tuple(x.shape[-2:]) == tuple(size):
+        return x
+    return F.interpolate(x, size=size, mode="bilinear", align_corners=True)
+
+
+def image_head_loss(
+    logits: torch.Tensor,
+    labels: torch.Tensor,
+    weights: tuple[float, float, float] = (1.0, 1.5, 1.0),
+    ignore_index: int = IGNORE_INDEX,
+) -> torch.Tensor:
+    """``w_ce·CE + w_lovasz·Lovász + w_boundary·boundary`` of image logits ``[B, C, H, W]`` vs labels ``[B, H, W]``."""
+    w_ce, w_lovasz, w_boundary = weights
+    loss = w_ce * cross_entropy(logits, labels, ignore_index)
+    if w_lovasz:
+        loss = loss + w_lovasz * lovasz_softmax(torch.softmax(logits, dim=1), labels, ignore_index)
+    if w_boundary:
+        loss = loss + w_boundary * boundary_loss(logits, labels, ignore_index)
+    return loss
+
+
+# --------------------------------------------------------------------------------------------------
+# The image network
+
+
+class CENetNetwork(nn.Module):
+    """Range image ``[B, 5, H, W]`` → main logits (and, with ``aux=True``, the three auxiliary logits)."""
+
+    def __init__(self, num_classes: int, in_channels: int = 5, channels: int = 128) -> None:
+        super().__init__()
+        self.stem = nn.Sequential(
+            ConvBNAct(in_channels, channels // 2),
+            ConvBNAct(channels // 2, channels),
+            ConvBNAct(channels, channels),
+        )
+        self.stages = nn.ModuleList(
+            make_stage(channels, channels, n, s) for n, s in zip(STAGE_BLOCKS, STAGE_STRIDES, strict=True)
+        )
+        self.fuse = nn.Sequential(ConvBNAct(channels * 5, 256), ConvBNAct(256, channels))
+        self.head = nn.Conv2d(channels, num_classes, 1)
+        self.aux_heads = nn.ModuleList(nn.Conv2d(channels, num_classes, 1) for _ in range(3))
+
+    def forward(self, image: torch.Tensor, aux: bool = False) -> torch.Tensor | list[torch.Tensor]:
+        x = self.stem(image)
+        size = (int(x.shape[-2]), int(x.shape[-1]))
+        feats = [x]
+        for stage in self.stages:
+            x = stage(x)
+            feats.append(upsample_to(x, size))
+        logits = self.head(self.fuse(torch.cat(feats, dim=1)))
+        if not aux:
+            return logits
+        return [logits, *(head(f) for head, f in zip(self.aux_heads, feats[2:], strict=True))]
+
+
+# --------------------------------------------------------------------------------------------------
+# The segmentor
+
+
+@dataclass
+class RangeBatch:
+    """A batch projected to range images, with the point ↔ pixel maps."""
+
+    image: torch.Tensor  # [B, 5, H, W]
+    proj_range: torch.Tensor  # [B, H, W], −1 where empty
+    label_image: torch.Tensor | None  # [B, H, W] label of every pixel's winning point, ignore where empty
+    point_batch: torch.Tensor  # [N]
+    py: torch.Tensor  # [N]
+    px: torch.Tensor  # [N]
+    depth: torch.Tensor  # [N]
+
+    @property
+    def flat_pixel(self) -> torch.Tensor:
+        """Index of every point's pixel into the flattened ``[B·H·W]`` image."""
+        _, _, h, w = self.image.shape
+        return (self.point_batch * h + self.py) * w + self.px
+
+
+class CENet(nn.Module):
+    """CENet segmentor: ``forward(batch) -> [N, num_classes]`` scores for every point of the batch.
+
+    In training mode the scores are the main head's logits at each point's pixel; in eval mode with
+    ``knn=True`` they are ``log`` of the normalised KNN votes (ties broken by the pixel's softmax), so
+    their argmax is the KNN-post-processed label.
+    """
+
+    def __init__(
+        self,
+        num_classes: int = 19,
+        height: int = 64,
+        width: int = 2048,
+        fov_up: float = 3.0,
+        fov_down: float = -25.0,
+        knn: bool = True,
+        knn_k: int = 7,
+        knn_search: int = 7,
+        knn_sigma: float = 1.0,
+        knn_cutoff: float = 2.0,
+        loss_weights: tuple[float, float, float] = (1.0, 1.5, 1.0),
+        ignore_index: int = IGNORE_INDEX,
+    ) -> None:
+        super().__init__()
+        self.num_classes = num_classes
+        self.height, self.width = height, width
+        self.fov_up, self.fov_down = fov_up, fov_down
+        self.knn = knn
+        self.knn_params = {"k": knn_k, "search": knn_search, "sigma": knn_sigma, "cutoff": knn_cutoff}
+        self.loss_weights = tuple(float(w) for w in loss_weights)
+        self.ignore_index = ignore_index
+        self.net = CENetNetwork(num_classes)
+
+    def project(self, batch: PointBatch) -> RangeBatch:
+        """Project every scan of ``batch`` to a range image (labels too, when the batch has them)."""
+        points = batch.points
+        images, ranges, label_images, pys, pxs, depths, bidx = [], [], [], [], [], [], []
+        for b in range(batch.batch_size):
+            sl = batch.scan(b)
+            p = points[sl]
+            r = range_projection(p[:, :3], p[:, 3], self.height, self.width, self.fov_up, self.fov_down)
+            images.append(r.image)
+            ranges.append(r.proj_range)
+            if batch.labels is not None:
+                lab = batch.labels[sl].long()
+                img = torch.full_like(r.proj_index, self.ignore_index)
+                img[r.mask] = lab[r.proj_index[r.mask]]
+                label_images.append(img)
+            pys.append(r.py)
+            pxs.append(r.px)
+            depths.append(r.depth)
+            bidx.append(torch.full_like(r.py, b))
+        return RangeBatch(
+            image=torch.stack(images),
+            proj_range=torch.stack(ranges),
+            label_image=torch.stack(label_images) if label_images else None,
+            point_batch=torch.cat(bidx),
+            py=torch.cat(pys),
+            px=torch.cat(pxs),
+            depth=torch.cat(depths),
+        )
+
+    def point_logits(self, rb: RangeBatch, logits: torch.Tensor) -> torch.Tensor:
+        """Gather image logits ``[B, C, H, W]`` at every point's pixel → ``[N, C]``."""
+        c = logits.shape[1]
+        return logits.permute(0, 2, 3, 1).reshape(-1, c)[rb.flat_pixel]
+
+    def knn_scores(self, rb: RangeBatch, logits: torch.Tensor) -> torch.Tensor:
+        """KNN back-projection: ``log`` of normalised neighbour votes (+ a tie-breaking share of the softmax)."""
+        pred = logits.argmax(dim=1)
+        votes = knn_votes(
+            rb.proj_range, pred, rb.depth, rb.point_batch, rb.py, rb.px, self.num_classes, **self.knn_params
+        )
+        probs = torch.softmax(self.point_logits(rb, logits), dim=1)
+        scores = votes + 1e-3 * probs
+        return torch.log(scores / scores.sum(dim=1, keepdim=True))
+
+    def forward(self, batch: PointBatch) -> torch.Tensor:
+        rb = self.project(batch)
+        logits = self.net(rb.image)
+        assert isinstance(logits, torch.Tensor)
+        if self.training or not self.knn:
+            return self.point_logits(rb, logits)
+        return self.knn_scores(rb, logits)
+
+    def loss(self, logits: torch.Tensor, labels: torch.Tensor) -> torch.Tensor:
+        """Point-level cross-entropy (ignore excluded), e.g. for validation losses."""
+        return cross_entropy(logits, labels, self.ignore_index)
+
+    def training_loss(self, batch: PointBatch) -> torch.Tensor:
+        """Sum over the main and the three auxiliary heads of CE + 1.5 Lovász + 1.0 boundary on the label image."""
+        if batch.labels is None:
+            raise ValueError("training_loss needs a labelled batch")
+        rb = self.project(batch)
+        assert rb.label_image is not None
+        heads = self.net(rb.image, aux=True)
+        return sum(
+            (image_head_loss(h, rb.label_image, self.loss_weights, self.ignore_index) for h in heads),
+            start=torch.zeros((), device=rb.image.device),
+        )
+
+    # ONNX protocol (lidarseg_cli.export.onnx): the image network, range image in → main logits out
+    def export_module(self) -> nn.Module:
+        """The exportable part: the image network (``[B, 5, H, W]`` → ``[B, C, H, W]``); KNN stays in PyTorch."""
+        return self.net
+
+    def export_inputs(self, batch: PointBatch) -> tuple[torch.Tensor, ...]:
+        return (self.project(batch).image,)
+
+    def export_names(self) -> tuple[list[str], list[str], dict[str, dict[int, str]]]:
+        return ["range_image"], ["logits"], {"range_image": {0: "batch"}, "logits": {0: "batch"}}
+
+    def extra_repr(self) -> str:
+        return f"image={self.height}x{self.width}, fov=({self.fov_up}, {self.fov_down}), knn={self.knn}"
+
+
+# --------------------------------------------------------------------------------------------------
+# Options and registration
+
+
+def check_image_options(height: Any, width: Any, fov_up: Any, fov_down: Any, family_name: str) -> None:
+    """Validate range-image options; :class:`ConfigError` on a bad value."""
+    for name, value in (("height", height), ("width", width)):
+        if isinstance(value, bool) or not isinstance(value, int) or value <= 0 or value % 8:
+            raise ConfigError(f"{family_name} option {name} must be a positive multiple of 8, got {value!r}")
+    for name, value in (("fov_up", fov_up), ("fov_down", fov_down)):
+        if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
+            raise ConfigError(f"{family_name} option {name} must be a number of degrees, got {value!r}")
+    if not -90 <= fov_down < fov_up <= 90:
+        raise ConfigError(f"{family_name}: need -90 <= fov_down < fov_up <= 90, got ({fov_up}, {fov_down})")
+
+
+_CENET_OPTIONS = {
+    "height", "width", "fov_up", "fov_down", "knn", "knn_k", "knn_search", "knn_sigma", "knn_cutoff", "loss_weights",
+}  # fmt: skip
+
+
+def cenet_resnet34(num_classes: int = 19, **options: Any) -> CENet:
+    """CENet with the ResNet-34 range backbone (6.78 M parameters with 19 classes)."""
+    unknown = set(options) - _CENET_OPTIONS
+    if unknown:
+        raise ConfigError(
+            f"unknown cenet option(s): {', '.join(sorted(unknown))}", hint=f"valid: {', '.join(sorted(_CENET_OPTIONS))}"
+        )
+    if isinstance(num_classes, bool) or not isinstance(num_classes, int) or num_classes < 2:
+        raise ConfigError(f"num_classes must be an integer >= 2, got {num_classes!r}")
+    height = options.get("height", 64)
+    width = options.get("width", 2048)
+    fov_up = options.get("fov_up", 3.0)
+    fov_down = options.get("fov_down", -25.0)
+    check_image_options(height, width, fov_up, fov_down, "cenet")
+    if width not in WIDTHS:
+        raise ConfigError(f"cenet option width must be one of {WIDTHS}, got {width!r}")
+    k, search = options.get("knn_k", 7), options.get("knn_search", 7)
+    if not (isinstance(search, int) and search % 2 == 1 and search > 0 and isinstance(k, int) and 1 <= k <= search**2):
+        raise ConfigError(f"cenet: need an odd knn_search and 1 <= knn_k <= knn_search², got {k!r}, {search!r}")
+    weights = options.get("loss_weights", (1.0, 1.5, 1.0))
+    if len(weights) != 3:
+        raise ConfigError("cenet option loss_weights must be [ce, lovasz, boundary]")
+    return CENet(
+        num_classes=num_classes,
+        height=height,
+        width=width,
+        fov_up=float(fov_up),
+        fov_down=float(fov_down),
+        knn=bool(options.get("knn", True)),
+        knn_k=k,
+        knn_search=search,
+        knn_sigma=float(options.get("knn_sigma", 1.0)),
+        knn_cutoff=float(options.get("knn_cutoff", 2.0)),
+        loss_weights=tuple(float(w) for w in weights),  # type: ignore[arg-type]
+    )
+
+
+family = ModelFamily(
+    name="cenet",
+    representation="range",
+    variants={"resnet34": cenet_resnet34},
+    description="CENet range-view segmentor (ResNet-34, 64×W range image, aux heads, KNN post-processing)",
+    default_variant="resnet34",
+)

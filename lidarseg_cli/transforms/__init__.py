@@ -1,0 +1,1 @@
+"""Data-side transforms: range-image / frustum projection (``projection``) and grids (``grids``)."""
