@@ -9,6 +9,7 @@ under ``torch.autocast`` with float32 parameters, as training does.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import platform
@@ -23,7 +24,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from lidarseg_cli.backends.base import SparseBackend, SparseTensor
+from lidarseg_cli.backends.base import SparseBackend, SparseCache, SparseTensor
 from lidarseg_cli.errors import BackendError, DataError
 
 SCHEMA = "lidarseg.bench-ops/1"
@@ -189,12 +190,12 @@ def _bench_one(
     weight = (torch.randn(volume, cin, cout, generator=gen, device=dev) / math.sqrt(volume * cin)).requires_grad_()
 
     def build() -> None:
-        fresh = be.sparse_tensor(coords, base.feats)
         if spec["transposed"]:
-            fresh = be.conv3d(fresh, w_down, None, **dict(spec, transposed=False))
-            # the transposed map is the encoder's map: building it means building the strided one
-            fresh.cache.kernel_maps.clear()
-            fresh.cache.coords[(1, 1, 1)] = coords
+            # a forced rebuild of the map from the finer level (in a model the encoder's map is
+            # reused: 0 ms); the strided conv that made the coarse level is set-up, not timed
+            fresh = dataclasses.replace(x, cache=SparseCache(coords={(1, 1, 1): coords, x.stride: x.coords}))
+        else:
+            fresh = be.sparse_tensor(coords, base.feats)
         kernel_map = getattr(be, "kernel_map", None)
         if kernel_map is not None:  # native: time the map alone
             kernel_map(fresh, spec["kernel_size"], spec["stride"], spec["padding"], spec["transposed"])

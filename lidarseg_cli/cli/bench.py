@@ -1,4 +1,4 @@
-"""``lidarseg bench-backend``: time sparse backends on a real scan."""
+"""``lidarseg bench-backend``: compare sparse backends on a whole model (default) or per op (``--ops``)."""
 
 from __future__ import annotations
 
@@ -16,56 +16,98 @@ OPS_HELP = "subm_k3, down_k2s2, up_k2s2, down_k3s2p1"
 
 def bench_backend(
     backends: Annotated[
-        list[str] | None, typer.Option("--backend", "-b", help="Backend to time (repeatable; default: native).")
+        list[str] | None,
+        typer.Option("--backend", "-b", help="Backend to time (repeatable; default: every installed one)."),
     ] = None,
-    all_backends: Annotated[bool, typer.Option("--all", help="Every installed backend, one after the other.")] = False,
+    all_backends: Annotated[bool, typer.Option("--all", help="Every installed backend (the default).")] = False,
+    model: Annotated[
+        str, typer.Option("--model", help="Preset whose model is timed (model mode).")
+    ] = "minkunet-34-w32",
     scan: Annotated[
         Path | None,
         typer.Option("--scan", help="Scan to time on (.bin, SemanticKITTI format); default: the shared real scan."),
     ] = None,
-    voxel_size: Annotated[float, typer.Option("--voxel-size", help="Voxel edge in metres.")] = 0.05,
-    ops: Annotated[str, typer.Option("--ops", help=f"Comma-separated ops: {OPS_HELP}.")] = "subm_k3,down_k2s2,up_k2s2",
-    dtypes: Annotated[str, typer.Option("--dtypes", help="Comma-separated: float32, bfloat16, float16.")] = (
+    voxel_size: Annotated[
+        float | None, typer.Option("--voxel-size", help="Voxel edge in metres (default: the preset's / 0.05).")
+    ] = None,
+    amp: Annotated[bool, typer.Option("--amp", help="Also time autocast (bfloat16 on CPU, float16 on CUDA).")] = False,
+    plot: Annotated[Path | None, typer.Option("--plot", help="Write a bar chart PNG (model mode).")] = None,
+    ops: Annotated[
+        str | None, typer.Option("--ops", help=f"Per-op mode with these comma-separated ops: {OPS_HELP}.")
+    ] = None,
+    dtypes: Annotated[str, typer.Option("--dtypes", help="Per-op mode: float32, bfloat16, float16.")] = (
         "float32,bfloat16"
     ),
     threads: Annotated[int, typer.Option("--threads", min=1, help="CPU threads (torch.set_num_threads).")] = 2,
-    repeats: Annotated[int, typer.Option("--repeats", min=1, help="Timed runs per figure (median reported).")] = 5,
-    warmup: Annotated[int, typer.Option("--warmup", min=0, help="Untimed runs before timing.")] = 2,
+    repeats: Annotated[int, typer.Option("--repeats", min=1, help="Timed runs per figure (median reported).")] = 3,
+    warmup: Annotated[int, typer.Option("--warmup", min=0, help="Untimed runs before timing.")] = 1,
     device: Annotated[str, typer.Option("--device", help="cpu, cuda or cuda:N.")] = "cpu",
     as_json: JsonOption = False,
 ) -> None:
-    """Time each sparse-convolution op of a backend on a real scan.
+    """Compare sparse backends on one real scan with the same weights.
 
-    For every op and channel width (4→32, 32→32, 64→64, 128→128): kernel-map build time, forward,
-    forward+backward (median of --repeats after --warmup, with the spread), neighbour pairs, achieved
-    GFLOP/s (2 × pairs × Cin × Cout per pass) and the fraction of this machine's matrix-multiply
-    ceiling, measured with torch.mm in the same run. JSON schema: lidarseg.bench-ops/1 (one document
-    per run; several backends give {"schema": "lidarseg.bench-ops/1", "runs": [...]}).
+    Model mode (default): for every installed backend (or each --backend), the --model preset's
+    model with native's weights: availability and reason, logit parity with native (max abs and
+    relative error), training iterations/s (forward, backward, AdamW step), inference scans/s and
+    peak memory (RSS on CPU, allocated on CUDA), float32 and with --amp the autocast dtype; median
+    of --repeats after --warmup with the spread, backends interleaved. JSON: lidarseg.bench/1.
+
+    Per-op mode (--ops LIST): kernel-map build, forward and forward+backward per op and channel
+    width, GFLOP/s against the machine's matmul ceiling. JSON: lidarseg.bench-ops/1.
     """
+    from lidarseg_cli.engine.device import resolve_device
+
+    target = resolve_device(device)
+    names = list(backends or [])
+    if all_backends and names:
+        raise UsageError("--all and --backend exclude each other", hint="drop one of them")
+    if ops is not None:
+        _per_op(names, all_backends, ops, scan, voxel_size or 0.05, dtypes, threads, repeats, warmup, target,
+                as_json)
+        return
+    from lidarseg_cli.bench.models import benchmark_models, plot_models, render_models_table
+    from lidarseg_cli.cli.output import stderr
+
+    console = stderr()
+    result = benchmark_models(
+        names or None, preset=model, scan=scan, voxel_size=voxel_size, threads=threads, repeats=repeats,
+        warmup=warmup, amp=amp, device=str(target), progress=lambda msg: console.print(f"[dim]{msg}[/]"),
+    )
+    if plot is not None:
+        plot_models(result, plot)
+        console.print(f"bar chart written to {plot}")
+    if as_json:
+        emit_json("lidarseg.bench/1", result)
+        return
+    stdout().print(render_models_table(result))
+
+
+def _per_op(
+    names: list[str], all_backends: bool, ops: str, scan: Path | None, voxel_size: float, dtypes: str,
+    threads: int, repeats: int, warmup: int, target: object, as_json: bool,
+) -> None:
     from lidarseg_cli.bench.ops import DEFAULT_SCAN, OPS, benchmark_ops, render_ops_table
     from lidarseg_cli.cli.output import stderr
-    from lidarseg_cli.engine.device import load_backend, resolve_device
+    from lidarseg_cli.engine.device import load_backend
     from lidarseg_cli.plugins import PluginRegistry
 
-    names = list(backends or [])
     if all_backends:
         names = PluginRegistry().names("backends")
     names = names or ["native"]
-    wanted_ops = tuple(o.strip() for o in ops.split(",") if o.strip())
-    unknown = [o for o in wanted_ops if o not in OPS]
+    wanted = tuple(o.strip() for o in ops.split(",") if o.strip()) or tuple(OPS)
+    unknown = [o for o in wanted if o not in OPS]
     if unknown:
         raise UsageError(f"unknown op(s) {', '.join(unknown)}", hint=f"choose from {OPS_HELP}")
     scan = scan or DEFAULT_SCAN
-    target = resolve_device(device)
     for name in names:  # refuse unusable backends before any timing starts
-        load_backend(name, target, amp=False)
+        load_backend(name, target, amp=False)  # type: ignore[arg-type]
     runs = []
     for name in names:
         stderr().print(f"[bold]bench-backend[/]: {name} on {scan}")
         runs.append(
             benchmark_ops(
                 name, scan, voxel_size=voxel_size, threads=threads, repeats=repeats, warmup=warmup,
-                dtypes=tuple(d.strip() for d in dtypes.split(",") if d.strip()), ops=wanted_ops,
+                dtypes=tuple(d.strip() for d in dtypes.split(",") if d.strip()), ops=wanted,
                 device=str(target), progress=True,
             )
         )

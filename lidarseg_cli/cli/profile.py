@@ -3,14 +3,13 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any
 
 import typer
 
 from lidarseg_cli.cli.options import BackendOption, DeviceOption, JsonOption, PresetOption, SetOption
 from lidarseg_cli.cli.output import emit_json, stdout
 from lidarseg_cli.config.presets import resolve
-from lidarseg_cli.errors import UsageError
 
 SCHEMA = "lidarseg.profile/1"
 
@@ -19,37 +18,88 @@ def profile(
     preset: PresetOption,
     overrides: SetOption = None,
     scan: Annotated[
-        Path | None, typer.Option("--scan", help="Scan to profile on (.bin); default: a synthetic scan.")
+        Path | None,
+        typer.Option("--scan", help="Scan to profile on (.bin); default: the shared real scan, else a synthetic one."),
     ] = None,
+    params_only: Annotated[
+        bool, typer.Option("--params-only", help="Only count trainable parameters (no scan, no timing; fast).")
+    ] = False,
+    voxel_size: Annotated[
+        float | None, typer.Option("--voxel-size", help="Override the preset's voxel size for the timing run.")
+    ] = None,
+    repeats: Annotated[int, typer.Option("--repeats", min=1, help="Timed forward passes (median reported).")] = 3,
+    warmup: Annotated[int, typer.Option("--warmup", min=0, help="Untimed passes before timing.")] = 1,
+    threads: Annotated[int, typer.Option("--threads", min=1, help="CPU threads (torch.set_num_threads).")] = 2,
     backend: BackendOption = None,
-    device: DeviceOption = "auto",
+    device: DeviceOption = "cpu",
     as_json: JsonOption = False,
 ) -> None:
-    """Report the trainable parameters of a preset's model (per-layer time and memory land later)."""
-    resolved = resolve(preset, overrides or [])
-    if scan is not None:
-        raise UsageError("--scan (per-layer timing) is not built yet", hint="drop --scan to get the parameter count")
-    config = resolved.config
+    """Show where a preset's model spends its parameters, compute, time and memory on one scan.
 
+    Reports trainable parameters, multiply-accumulates (sparse layers counted from the scan's actual
+    kernel-map pairs), per-layer forward time and share (the layers sum to the measured total),
+    peak memory, and data-loading time per scan against model time. --params-only skips the scan.
+    """
+    resolved = resolve(preset, overrides or [])
+    config = resolved.config
     from lidarseg_cli.engine.build import build_model, label_space
     from lidarseg_cli.models import count_parameters
 
     labels = label_space(config.dataset)
-    model = build_model(config, labels.num_classes, None)
-    parameters = count_parameters(model)
-    payload = {
+    payload: dict[str, Any] = {
         "preset": resolved.preset,
         "family": config.model.family,
         "variant": config.model.variant,
         "num_classes": labels.num_classes,
         "dataset": config.dataset.name,
-        "parameters": parameters,
     }
+    if params_only:
+        payload["parameters"] = count_parameters(build_model(config, labels.num_classes, None))
+    else:
+        from lidarseg_cli.bench.profile import profile_model
+
+        payload.update(
+            profile_model(
+                config,
+                scan,
+                backend=backend,
+                device=device,
+                threads=threads,
+                repeats=repeats,
+                warmup=warmup,
+                voxel_size=voxel_size,
+            )
+        )
+        payload.pop("schema", None)
     if as_json:
         emit_json(SCHEMA, payload)
         return
-    stdout().print(
-        f"{config.model.family}/{config.model.variant} ({labels.num_classes} classes, {config.dataset.name}): "
-        f"{parameters:,} trainable parameters ({parameters / 1e6:.2f} M)",
+    _print_human(payload)
+
+
+def _print_human(p: dict[str, Any]) -> None:
+    out = stdout()
+    out.print(
+        f"{p['family']}/{p['variant']} ({p['num_classes']} classes, {p['dataset']}): "
+        f"{p['parameters']:,} trainable parameters ({p['parameters'] / 1e6:.2f} M)",
         highlight=False,
     )
+    if "timing" not in p:
+        return
+    from rich.table import Table
+
+    t = p["timing"]
+    out.print(
+        f"scan {p['scan']['source']}: {p['scan']['points']:,} points, {p['scan']['voxels']:,} voxels; "
+        f"{p['gmacs']:.1f} GMAC; forward {t['forward_total_ms']:.0f} ms (layers cover {t['coverage']:.0%}); "
+        f"train step {t['train_step_ms']:.0f} ms; data {p['data']['load_ms_per_scan']:.0f} ms/scan",
+        highlight=False,
+    )
+    table = Table(title="time by layer type")
+    for col in ("type", "count", "time ms", "share", "GMAC"):
+        table.add_column(col, justify="right" if col != "type" else "left")
+    for name, agg in sorted(p["by_type"].items(), key=lambda kv: -kv[1]["time_ms"]):
+        table.add_row(
+            name, str(agg["count"]), f"{agg['time_ms']:.1f}", f"{agg['share']:.1%}", f"{agg['macs'] / 1e9:.2f}"
+        )
+    out.print(table)

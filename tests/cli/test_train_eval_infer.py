@@ -218,7 +218,7 @@ def test_ctrl_c_saves_prints_resume_command_and_exits_130(tmp_path: Path) -> Non
     ],
 )
 def test_profile_parameter_counts(preset: str, expected: float, capsys: pytest.CaptureFixture[str]) -> None:
-    res = run_json(capsys, ["profile", "-p", preset])
+    res = run_json(capsys, ["profile", "-p", preset, "--params-only"])
     assert res["schema"] == "lidarseg.profile/1" and res["num_classes"] == 19 and res["family"] == "minkunet"
     if isinstance(expected, int):
         assert res["parameters"] == expected

@@ -1,0 +1,386 @@
+"""Model-level benchmark of every sparse backend (``lidarseg bench-backend [--all]``).
+
+One real scan, one model (a preset's, default MinkUNet-34-W32) with one set of weights, copied into
+every backend's run. Per backend and precision (float32, and bfloat16/float16 autocast with
+``amp=True`` where the backend supports it): availability and the reason, parity of the logits with
+native (max abs and relative error), training iterations/s (forward, loss, backward, AdamW step),
+inference scans/s and the peak memory (resident set size on CPU, read from ``/proc/self/status``
+after resetting the high-water mark; ``max_memory_allocated`` on CUDA). Timings are the median of
+``repeats`` runs after ``warmup`` with the inter-quartile spread, and the backends are *interleaved*
+(run 1 of every backend, then run 2, ...) so that load from other jobs hits all of them alike.
+
+The voxel cap of training presets is not applied: every backend sees the same voxels.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import copy
+import ctypes
+import platform
+import statistics
+import sys
+import time
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from lidarseg_cli.bench.ops import DEFAULT_SCAN, _cpu_model
+from lidarseg_cli.errors import DataError
+
+SCHEMA = "lidarseg.bench/1"
+DEFAULT_PRESET = "minkunet-34-w32"
+
+
+# -- memory ------------------------------------------------------------------------------------
+def _status_kb(field_name: str) -> int | None:
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith(field_name + ":"):
+                return int(line.split()[1])
+    except (OSError, ValueError):
+        pass
+    return None
+
+
+def _trim_heap() -> None:
+    with contextlib.suppress(OSError, AttributeError):
+        ctypes.CDLL("libc.so.6").malloc_trim(0)
+
+
+@contextlib.contextmanager
+def peak_memory(device: torch.device, out: dict[str, float | None]) -> Iterator[None]:
+    """Measure the peak memory of the block into ``out`` (MiB): RSS on CPU, allocated on CUDA.
+
+    On CPU the kernel's RSS high-water mark is reset first (``/proc/self/clear_refs``), so the peak
+    is that of this block, on top of what the process already held (``rss_before_mb``).
+    """
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+        torch.cuda.reset_peak_memory_stats(device)
+        before = torch.cuda.memory_allocated(device)
+        yield
+        torch.cuda.synchronize(device)
+        out["peak_mb"] = torch.cuda.max_memory_allocated(device) / 2**20
+        out["before_mb"] = before / 2**20
+        out["kind"] = "cuda_max_allocated"  # type: ignore[assignment]
+        return
+    _trim_heap()
+    with contextlib.suppress(OSError), open("/proc/self/clear_refs", "w") as fh:
+        fh.write("5")
+    before = _status_kb("VmRSS")
+    yield
+    peak = _status_kb("VmHWM")
+    out["peak_mb"] = None if peak is None else peak / 1024
+    out["before_mb"] = None if before is None else before / 1024
+    out["kind"] = "cpu_rss_hwm"  # type: ignore[assignment]
+
+
+# -- timing ------------------------------------------------------------------------------------
+def _summary(times: list[float]) -> dict[str, float]:
+    q = np.percentile(times, [25, 75]) if len(times) > 1 else [times[0], times[0]]
+    med = statistics.median(times)
+    return {
+        "median_s": med,
+        "iqr_s": float(q[1] - q[0]),
+        "min_s": min(times),
+        "max_s": max(times),
+        "runs": len(times),
+        "per_s": 1.0 / med if med > 0 else float("inf"),
+    }
+
+
+@dataclass
+class _Runner:
+    """One backend's model, optimizer and step functions for one precision."""
+
+    name: str
+    backend: Any
+    model: torch.nn.Module
+    optimizer: torch.optim.Optimizer
+    amp_dtype: torch.dtype | None
+    device: torch.device
+    times: dict[str, list[float]] = field(default_factory=lambda: {"train": [], "infer": []})
+
+    def _autocast(self) -> Any:
+        if self.amp_dtype is None:
+            return contextlib.nullcontext()
+        return torch.autocast(self.device.type, dtype=self.amp_dtype)
+
+    def train_step(self, batch: Any) -> None:
+        self.model.train()
+        self.optimizer.zero_grad(set_to_none=True)
+        with self._autocast():
+            loss = self.model.training_loss(batch, self.backend)  # type: ignore[operator]
+        loss.backward()
+        self.optimizer.step()
+
+    def infer_step(self, batch: Any) -> torch.Tensor:
+        self.model.eval()
+        with torch.no_grad(), self._autocast():
+            return self.model.forward(batch, backend=self.backend)  # type: ignore[no-any-return]
+
+
+def _sync(device: torch.device) -> Callable[[], None]:
+    return (lambda: torch.cuda.synchronize(device)) if device.type == "cuda" else (lambda: None)
+
+
+def load_scan(scan: Path | None, device: torch.device, seed: int = 0) -> tuple[Any, Path]:
+    """The scan as a one-scan :class:`PointBatch` with seeded random labels (timing needs no truth)."""
+    from lidarseg_cli.data.batch import collate
+
+    path = Path(scan) if scan is not None else DEFAULT_SCAN
+    if not path.exists():
+        raise DataError(f"benchmark scan not found: {path}", hint="pass --scan PATH to a KITTI .bin file")
+    points = np.fromfile(path, dtype=np.float32).reshape(-1, 4)
+    labels = np.random.default_rng(seed).integers(0, 19, points.shape[0])
+    return collate([{"points": points, "labels": labels}]).to(device), path
+
+
+def build_bench_model(preset: str, voxel_size: float | None, seed: int = 0) -> tuple[torch.nn.Module, dict[str, Any]]:
+    """The preset's model (no voxel cap), seeded, and a description of it."""
+    from lidarseg_cli.config.presets import resolve
+    from lidarseg_cli.engine.build import label_space, model_options
+    from lidarseg_cli.models import count_parameters, create_model
+
+    config = resolve(preset).config
+    num_classes = label_space(config.dataset).num_classes
+    options = model_options(config, None)
+    options.pop("max_voxels", None)
+    if voxel_size is not None:
+        options["voxel_size"] = voxel_size
+    torch.manual_seed(seed)
+    model = create_model(config.model.family, config.model.variant, num_classes=num_classes, **options)
+    info = {
+        "preset": preset,
+        "family": config.model.family,
+        "variant": config.model.variant,
+        "num_classes": num_classes,
+        "voxel_size": options.get("voxel_size"),
+        "parameters": count_parameters(model),
+    }
+    return model, info
+
+
+def _precisions(caps: Any, device: torch.device, amp: bool) -> list[tuple[str, torch.dtype | None, str]]:
+    """``(label, autocast dtype, refusal reason)`` per precision to measure."""
+    from lidarseg_cli.engine.device import amp_dtype
+
+    out: list[tuple[str, torch.dtype | None, str]] = [("float32", None, "")]
+    if amp:
+        dtype = amp_dtype(device)
+        name = str(dtype).removeprefix("torch.")
+        reason = "" if caps.supports(device=device.type, dtype=name) else f"no {name} support on {device.type}"
+        out.append((f"amp-{name}", dtype, reason))
+    return out
+
+
+def benchmark_models(
+    backends: Sequence[str] | None = None,
+    preset: str = DEFAULT_PRESET,
+    scan: Path | None = None,
+    voxel_size: float | None = None,
+    threads: int = 2,
+    repeats: int = 3,
+    warmup: int = 1,
+    amp: bool = False,
+    device: str = "cpu",
+    lr: float = 1e-3,
+    progress: Callable[[str], None] | None = None,
+) -> dict[str, Any]:
+    """Run the model-level benchmark; returns a JSON-serialisable document body (``lidarseg.bench/1``).
+
+    ``backends=None`` means every backend installed in the ``lidarseg.backends`` group.
+    """
+    from lidarseg_cli.plugins import PluginRegistry
+
+    say = progress or (lambda _msg: None)
+    dev = torch.device(device)
+    torch.set_num_threads(threads)
+    sync = _sync(dev)
+    registry = PluginRegistry()
+    names = list(backends) if backends else registry.names("backends")
+    if "native" not in names:
+        names.insert(0, "native")  # the reference for parity and ratios
+    batch, scan_path = load_scan(scan, dev)
+    reference, model_info = build_bench_model(preset, voxel_size)
+    reference = reference.to(dev)
+    state = copy.deepcopy(reference.state_dict())
+    num_voxels = int(reference.voxelize(batch).coords.shape[0])  # type: ignore[operator]
+
+    rows: list[dict[str, Any]] = []
+    runners: list[tuple[dict[str, Any], _Runner]] = []
+    native_logits: torch.Tensor | None = None
+    for name in names:
+        try:
+            backend = registry.load("backends", name)
+            caps = backend.capabilities()
+        except Exception as exc:  # a broken plugin is reported, not fatal
+            rows.append({"backend": name, "precision": "float32", "available": False,
+                         "reason": f"{type(exc).__name__}: {exc}"})
+            continue
+        if not caps.available or not caps.supports(device=dev.type, dtype="float32"):
+            reason = caps.reason or f"does not run float32 on {dev.type} (devices: {', '.join(caps.devices)})"
+            rows.append({"backend": name, "precision": "float32", "available": False, "reason": reason})
+            continue
+        for label, dtype, refusal in _precisions(caps, dev, amp):
+            row: dict[str, Any] = {"backend": name, "precision": label, "available": not refusal, "reason": refusal}
+            rows.append(row)
+            if refusal:
+                continue
+            model = copy.deepcopy(reference)
+            model.load_state_dict(state)
+            runner = _Runner(name, backend, model, torch.optim.AdamW(model.parameters(), lr=lr), dtype, dev)
+            say(f"{name} {label}: parity")
+            try:
+                logits = runner.infer_step(batch).float()
+                sync()
+            except Exception as exc:
+                row.update(available=False, reason=f"{type(exc).__name__}: {exc}")
+                continue
+            if name == "native" and dtype is None:
+                native_logits = logits
+            if native_logits is not None:
+                diff = (logits - native_logits).abs()
+                scale = float(native_logits.abs().max())
+                row["parity"] = {"max_abs": float(diff.max()), "max_rel": float(diff.max()) / max(scale, 1e-30),
+                                 "reference": "native float32"}
+            runners.append((row, runner))
+
+    for kind in ("infer", "train"):
+        step: Callable[[_Runner], Any] = (
+            (lambda r: r.train_step(batch)) if kind == "train" else (lambda r: r.infer_step(batch))
+        )
+        for row, runner in runners:  # warm-up and peak memory, one backend at a time
+            say(f"{runner.name} {row['precision']}: {kind} warm-up")
+            mem: dict[str, float | None] = {}
+            with peak_memory(dev, mem):
+                step(runner)
+                sync()
+            for _ in range(max(0, warmup - 1)):
+                step(runner)
+            sync()
+            row.setdefault("memory", {})[kind] = mem
+        for rep in range(repeats):  # interleaved timed runs
+            for row, runner in runners:
+                say(f"{runner.name} {row['precision']}: {kind} run {rep + 1}/{repeats}")
+                start = time.perf_counter()
+                step(runner)
+                sync()
+                runner.times[kind].append(time.perf_counter() - start)
+        for row, runner in runners:
+            row[kind] = _summary(runner.times[kind])
+
+    base = {r["precision"]: r for r in rows if r["backend"] == "native" and "train" in r}
+    native32 = base.get("float32")
+    for row in rows:
+        if "train" in row and native32 is not None:
+            row["native_fp32_speedup_over_this"] = {
+                "train": native32["train"]["per_s"] / row["train"]["per_s"],
+                "infer": native32["infer"]["per_s"] / row["infer"]["per_s"],
+            }
+    return {
+        "model": model_info,
+        "scan": {"path": str(scan_path), "points": int(batch.points.shape[0]), "voxels": num_voxels},
+        "settings": {"threads": threads, "repeats": repeats, "warmup": warmup, "amp": amp, "device": str(dev),
+                     "optimizer": f"AdamW(lr={lr})", "voxel_cap": None, "interleaved": True},
+        "environment": {"torch": torch.__version__, "python": platform.python_version(), "cpu": _cpu_model(),
+                        "platform": sys.platform},
+        "results": rows,
+    }
+
+
+# -- presentation ------------------------------------------------------------------------------
+def _fmt_rate(stat: dict[str, float] | None) -> str:
+    if not stat:
+        return "-"
+    iqr_rate = stat["iqr_s"] / stat["median_s"] * stat["per_s"] if stat["median_s"] else 0.0
+    return f"{stat['per_s']:.3f} (±{iqr_rate:.3f})"
+
+
+def render_models_table(result: dict[str, Any]) -> Any:
+    """A rich table of :func:`benchmark_models`' result."""
+    from rich.table import Table
+
+    info, scan = result["model"], result["scan"]
+    table = Table(
+        title=f"{info['family']}-{info['variant']} ({info['parameters']:,} params) on {Path(scan['path']).name}: "
+        f"{scan['points']:,} points, {scan['voxels']:,} voxels, {result['settings']['threads']} threads"
+    )
+    for col in ("backend", "precision", "status", "max abs err", "max rel err", "train it/s (IQR)",
+                "infer scans/s (IQR)", "peak train MiB", "peak infer MiB", "native fp32 ×"):
+        table.add_column(col, justify="left" if col in ("backend", "precision", "status") else "right")
+    for row in result["results"]:
+        parity = row.get("parity") or {}
+        mem = row.get("memory") or {}
+        ratio = row.get("native_fp32_speedup_over_this")
+        table.add_row(
+            row["backend"],
+            row["precision"],
+            "ok" if row["available"] else f"unavailable: {row['reason']}",
+            f"{parity['max_abs']:.2e}" if parity else "-",
+            f"{parity['max_rel']:.2e}" if parity else "-",
+            _fmt_rate(row.get("train")),
+            _fmt_rate(row.get("infer")),
+            f"{mem['train']['peak_mb']:.0f}" if mem.get("train", {}).get("peak_mb") else "-",
+            f"{mem['infer']['peak_mb']:.0f}" if mem.get("infer", {}).get("peak_mb") else "-",
+            f"{ratio['train']:.2f} / {ratio['infer']:.2f}" if ratio else "-",
+        )
+    return table
+
+
+def plot_models(result: dict[str, Any], path: Path) -> Path:
+    """Bar chart (PNG) of training it/s and inference scans/s per backend and precision."""
+    rows = [r for r in result["results"] if "train" in r]
+    labels = [f"{r['backend']}\n{r['precision']}" for r in rows]
+    panels = [("training iterations/s", [r["train"]["per_s"] for r in rows]),
+              ("inference scans/s", [r["infer"]["per_s"] for r in rows])]
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        return _plot_pil(labels, panels, path, result)
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4))
+    for ax, (title, values) in zip(axes, panels, strict=True):
+        ax.bar(range(len(values)), values, color="#4878a8")
+        ax.set_xticks(range(len(values)), labels, fontsize=8)
+        ax.set_title(title)
+    fig.suptitle(f"{result['model']['family']}-{result['model']['variant']}, {result['scan']['voxels']:,} voxels")
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
+
+
+def _plot_pil(labels: list[str], panels: list[tuple[str, list[float]]], path: Path, result: dict[str, Any]) -> Path:
+    from PIL import Image, ImageDraw
+
+    width, height, margin = 1000, 420, 50
+    img = Image.new("RGB", (width, height), "white")
+    draw = ImageDraw.Draw(img)
+    title = f"{result['model']['family']}-{result['model']['variant']}, {result['scan']['voxels']:,} voxels"
+    draw.text((margin, 10), title, fill="black")
+    panel_w = (width - 3 * margin) // 2
+    colours = ["#4878a8", "#e49444", "#6a9f58", "#d1615d", "#85b6b2", "#a87c9f"]
+    for p, (name, values) in enumerate(panels):
+        x0 = margin + p * (panel_w + margin)
+        top, bottom = 50, height - 70
+        draw.text((x0, 30), name, fill="black")
+        draw.line([(x0, bottom), (x0 + panel_w, bottom)], fill="black")
+        draw.line([(x0, top), (x0, bottom)], fill="black")
+        vmax = max(values) if values and max(values) > 0 else 1.0
+        slot = panel_w / max(len(values), 1)
+        for i, (label, value) in enumerate(zip(labels, values, strict=True)):
+            h = (bottom - top) * value / vmax
+            bx = x0 + i * slot + slot * 0.15
+            draw.rectangle([bx, bottom - h, bx + slot * 0.7, bottom], fill=colours[i % len(colours)])
+            draw.text((bx, bottom - h - 12), f"{value:.3g}", fill="black")
+            draw.multiline_text((bx, bottom + 5), label, fill="black")
+    img.save(path, format="PNG")
+    return path

@@ -1,0 +1,232 @@
+"""The MinkowskiEngine 0.5.4 backend (CPU-only source build, see ``build.sh``).
+
+Differences from lidarseg's semantics and how they are handled:
+
+* kernel offsets: ME enumerates them with the *first* coordinate fastest; lidarseg's canonical
+  layout is C order (last fastest). :func:`to_me_weight` permutes ``K`` explicitly.
+* strided conv: ME only produces outputs at strided *input* coordinates (``floor(c / s) * s``), while
+  lidarseg's outputs are every ``o`` with ``c = o*s - p + d`` for some active ``c`` (a superset for
+  ``k3 s2 p1``). The adapter computes lidarseg's output coordinates (the same arithmetic as the
+  native backend) and asks ME for results exactly there (``forward(input, coordinates=...)``). ME's
+  kernel region is ``-(k//2)..k//2`` for odd and ``0..k-1`` for even kernels, so only
+  ``padding == k // 2`` (odd) and ``padding == 0`` (even) are expressible: anything else raises
+  :class:`BackendError`.
+* threads: creating an ME sparse tensor resets the process's OpenMP thread count; every ME call is
+  wrapped to restore ``torch.get_num_threads()``.
+* import: ME 0.5.4 imports ``collections.Sequence`` (removed in Python 3.10); the aliases are
+  restored from ``collections.abc`` before the import.
+* dtypes: float32 only (no float16/bfloat16 kernels): autocast is refused.
+"""
+
+from __future__ import annotations
+
+import collections
+import collections.abc
+import contextlib
+import math
+from collections.abc import Iterator
+from typing import Any
+
+import torch
+
+from lidarseg_cli.backends.base import BACKEND_API_VERSION, OPS, Capabilities, SparseCache, SparseTensor, Triple
+from lidarseg_cli.backends.points import PointOpsMixin, check_coords
+from lidarseg_cli.errors import BackendError
+
+ME_VERSION = "0.5.4"
+BUILD_HINT = "build it with plugins/lidarseg-minkowski/build.sh (CPU-only source build, separate venv)"
+
+
+def _triple(value: int | tuple[int, ...] | list[int]) -> Triple:
+    if isinstance(value, int):
+        return (value, value, value)
+    a, b, c = (int(v) for v in value)
+    return (a, b, c)
+
+
+def me_offset_permutation(kernel: Triple) -> torch.Tensor:
+    """``perm[me_index] = canonical_index``: ME's first-fastest order → lidarseg's C order."""
+    k0, k1, k2 = kernel
+    perm = [(d0 * k1 + d1) * k2 + d2 for d2 in range(k2) for d1 in range(k1) for d0 in range(k0)]
+    return torch.tensor(perm, dtype=torch.long)
+
+
+def to_me_weight(weight: torch.Tensor, kernel: Triple) -> torch.Tensor:
+    """Canonical ``[K, C_in, C_out]`` → ME's ``kernel`` ``[K, C_in, C_out]`` in ME's offset order."""
+    return weight.index_select(0, me_offset_permutation(kernel).to(weight.device))
+
+
+def from_me_weight(weight: torch.Tensor, kernel: Triple) -> torch.Tensor:
+    """Inverse of :func:`to_me_weight`."""
+    inverse = torch.argsort(me_offset_permutation(kernel)).to(weight.device)
+    return weight.index_select(0, inverse)
+
+
+def _import_me() -> Any:
+    for name in ("Sequence", "Mapping", "MutableMapping", "Iterable", "Callable"):
+        if not hasattr(collections, name):
+            setattr(collections, name, getattr(collections.abc, name))
+    threads = torch.get_num_threads()
+    try:
+        import MinkowskiEngine as ME
+    finally:
+        torch.set_num_threads(threads)
+    return ME
+
+
+@contextlib.contextmanager
+def keep_threads() -> Iterator[None]:
+    """Restore torch's (OpenMP) thread count after ME reset it."""
+    threads = torch.get_num_threads()
+    try:
+        yield
+    finally:
+        if torch.get_num_threads() != threads:
+            torch.set_num_threads(threads)
+
+
+class MinkowskiBackend(PointOpsMixin):
+    """lidarseg's :class:`~lidarseg_cli.backends.base.SparseBackend` on MinkowskiEngine 0.5.4."""
+
+    name = "minkowski"
+    api_version = BACKEND_API_VERSION
+
+    def __init__(self) -> None:
+        self._me: Any = None
+        self._error: str | None = None
+
+    def library(self) -> Any:
+        if self._me is None and self._error is None:
+            try:
+                self._me = _import_me()
+            except Exception as exc:
+                self._error = f"MinkowskiEngine is not importable: {type(exc).__name__}: {exc}"
+        if self._me is None:
+            raise BackendError(self._error or "MinkowskiEngine is not importable", hint=BUILD_HINT)
+        return self._me
+
+    def capabilities(self) -> Capabilities:
+        try:
+            self.library()
+        except BackendError as exc:
+            return Capabilities(devices=(), dtypes=(), ops=(), available=False, reason=f"{exc.args[0]}; {BUILD_HINT}")
+        me_cuda = getattr(self._me, "is_cuda_available", lambda: False)()
+        devices = ("cpu", "cuda") if torch.cuda.is_available() and me_cuda else ("cpu",)
+        return Capabilities(devices=devices, dtypes=("float32",), ops=OPS)
+
+    def sparse_tensor(self, coords: torch.Tensor, feats: torch.Tensor, stride: Triple = (1, 1, 1)) -> SparseTensor:
+        if coords.ndim != 2 or coords.shape[1] != 4 or coords.is_floating_point():
+            raise BackendError(f"sparse coordinates must be an integer tensor [N, 4], got {tuple(coords.shape)}")
+        if feats.ndim != 2 or feats.shape[0] != coords.shape[0]:
+            raise BackendError(f"sparse features must be [N, C] with N = {coords.shape[0]}")
+        self._check(feats)
+        coords = coords.to(device=feats.device, dtype=torch.int32).contiguous()
+        check_coords(coords)
+        cache = SparseCache()
+        cache.coords[_triple(stride)] = coords
+        return SparseTensor(coords, feats, _triple(stride), self, cache)
+
+    def _check(self, feats: torch.Tensor) -> None:
+        caps = self.capabilities()
+        if not caps.available:
+            raise BackendError(caps.reason, hint=BUILD_HINT)
+        if feats.device.type not in caps.devices or feats.dtype != torch.float32:
+            raise BackendError(
+                f"MinkowskiEngine runs float32 on {', '.join(caps.devices)} only, got {feats.dtype} on {feats.device}",
+                hint="no --amp with the minkowski backend",
+            )
+
+    # -- ME plumbing ---------------------------------------------------------------------------
+    def _manager(self, x: SparseTensor) -> Any:
+        me = self.library()
+        mgr = x.cache.kernel_maps.get("me-manager")
+        if mgr is None:
+            with keep_threads():
+                mgr = me.CoordinateManager(D=3, coordinate_map_type=me.CoordinateMapType.CPU)
+            x.cache.kernel_maps["me-manager"] = mgr
+        return mgr
+
+    def _key(self, x: SparseTensor, coords: torch.Tensor, stride: Triple) -> Any:
+        """ME coordinate-map key of ``coords`` (level units) at tensor stride ``stride``, in our row order."""
+        cache = x.cache.kernel_maps
+        hit = cache.get(("me-key", id(coords)))
+        if hit is not None and hit[0] is coords:
+            return hit[1]
+        mgr = self._manager(x)
+        scaled = coords.clone()
+        scaled[:, 1:] *= torch.tensor(stride, dtype=coords.dtype, device=coords.device)
+        with keep_threads():
+            key, (unique, _inverse) = mgr.insert_and_map(scaled, tensor_stride=list(stride))
+        if unique.numel() != coords.shape[0] or not torch.equal(unique.cpu(), torch.arange(coords.shape[0])):
+            raise BackendError("MinkowskiEngine reordered unique coordinates; cannot keep lidarseg's row order")
+        cache[("me-key", id(coords))] = (coords, key)
+        return key
+
+    def conv3d(
+        self,
+        x: SparseTensor,
+        weight: torch.Tensor,
+        bias: torch.Tensor | None,
+        *,
+        kernel_size: Triple,
+        stride: Triple,
+        padding: Triple,
+        transposed: bool,
+    ) -> SparseTensor:
+        from lidarseg_cli.backends.native.kernel_map import build_strided
+
+        me = self.library()
+        kernel, stride, padding = _triple(kernel_size), _triple(stride), _triple(padding)
+        if torch.is_autocast_enabled(x.feats.device.type):
+            raise BackendError("MinkowskiEngine has no float16/bfloat16 kernels: autocast is not supported",
+                               hint="run float32 (no --amp)")
+        self._check(x.feats)
+        if weight.shape[0] != math.prod(kernel) or weight.shape[1] != x.feats.shape[1]:
+            raise BackendError(f"conv3d weight {tuple(weight.shape)} does not match kernel {kernel}")
+        expressible = all((p == k // 2) if k % 2 else (p == 0) for k, p in zip(kernel, padding, strict=True))
+        if stride != (1, 1, 1) and not expressible:
+            raise BackendError(
+                f"MinkowskiEngine cannot express kernel {kernel} with padding {padding}",
+                hint="ME's kernel region is -(k//2)..k//2 (odd k) or 0..k-1 (even k): use padding k//2 or 0",
+            )
+        if stride == (1, 1, 1):
+            if transposed or any(k % 2 == 0 for k in kernel):
+                raise BackendError(f"stride-1 convolution needs an odd kernel and no transpose, got {kernel}")
+            out_coords, out_stride = x.coords, x.stride
+        elif not transposed:
+            km_key = ("me-down", id(x.coords), kernel, stride, padding)
+            hit = x.cache.kernel_maps.get(km_key)
+            if hit is None or hit[0] is not x.coords:
+                out = build_strided(x.coords, kernel, stride, padding).out_coords
+                x.cache.kernel_maps[km_key] = (x.coords, out)
+            else:
+                out = hit[1]
+            out_coords = out
+            out_stride = tuple(a * b for a, b in zip(x.stride, stride, strict=True))  # type: ignore[assignment]
+            x.cache.coords.setdefault(out_stride, out_coords)
+        else:
+            out_stride = tuple(a // b for a, b in zip(x.stride, stride, strict=True))  # type: ignore[assignment]
+            fine = x.cache.coords.get(out_stride)
+            if fine is None:
+                raise BackendError(f"transposed conv to stride {out_stride} has no finer coordinates in the cache")
+            out_coords = fine
+        in_key = self._key(x, x.coords, x.stride)
+        out_key = self._key(x, out_coords, out_stride)
+        mgr = self._manager(x)
+        cls = me.MinkowskiConvolutionTranspose if transposed else me.MinkowskiConvolution
+        module = cls(weight.shape[1], weight.shape[2], kernel_size=list(kernel), stride=list(stride), bias=False,
+                     dimension=3)
+        with keep_threads():
+            inp = me.SparseTensor(x.feats, coordinate_map_key=in_key, coordinate_manager=mgr)
+            out_key_arg = out_key if stride != (1, 1, 1) else None
+            y = torch.func.functional_call(
+                module, {"kernel": to_me_weight(weight, kernel)}, (inp,), {"coordinates": out_key_arg}
+            )
+        feats = y.F
+        if bias is not None:
+            feats = feats + bias
+        return SparseTensor(out_coords, feats, out_stride, self, x.cache)  # type: ignore[arg-type]
+
+
+backend = MinkowskiBackend()
+"""The module-level instance registered as the ``minkowski`` entry point."""

@@ -1,0 +1,79 @@
+"""``lidarseg bench-backend`` model mode on a tiny scan: every installed backend, parity, timings, plot."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from helpers import run_cli
+
+from lidarseg_cli.bench.ops import DEFAULT_SCAN
+
+
+@pytest.fixture(scope="module")
+def tiny_scan(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A small real-scan crop (points within 15 m), or a synthetic cloud without the shared data."""
+    path = tmp_path_factory.mktemp("scan") / "tiny.bin"
+    if DEFAULT_SCAN.exists():
+        pts = np.fromfile(DEFAULT_SCAN, dtype=np.float32).reshape(-1, 4)
+        pts = pts[np.linalg.norm(pts[:, :2], axis=1) < 15][::4]
+    else:
+        rng = np.random.default_rng(0)
+        pts = np.concatenate([rng.uniform(-15, 15, (6000, 3)), rng.uniform(0, 1, (6000, 1))], 1).astype(np.float32)
+    pts.astype(np.float32).tofile(path)
+    return path
+
+
+def test_bench_backend_all_json_and_plot(tiny_scan: Path, tmp_path: Path) -> None:
+    png = tmp_path / "bench.png"
+    proc = run_cli(
+        "bench-backend", "--all", "--model", "minkunet-18-w16", "--scan", str(tiny_scan), "--voxel-size", "0.3",
+        "--repeats", "2", "--warmup", "1", "--amp", "--json", "--plot", str(png), timeout=600,
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    doc = json.loads(proc.stdout)
+    assert doc["schema"] == "lidarseg.bench/1"
+    assert doc["model"]["parameters"] == 5_435_235
+    assert doc["scan"]["voxels"] > 500
+    rows = {(r["backend"], r["precision"]): r for r in doc["results"]}
+    native = rows[("native", "float32")]
+    assert native["available"] and native["parity"]["max_abs"] == 0.0
+    assert native["train"]["per_s"] > 0 and native["infer"]["per_s"] > 0 and native["train"]["runs"] == 2
+    assert native["memory"]["train"]["peak_mb"] > 50
+    assert rows[("native", "amp-bfloat16")]["parity"]["max_rel"] < 0.1  # bf16 against fp32: loose
+    if importlib.util.find_spec("spconv") is not None:
+        sp = rows[("spconv", "float32")]
+        assert sp["available"], sp["reason"]
+        assert sp["parity"]["max_rel"] <= 1e-4
+        assert sp["train"]["per_s"] > 0 and sp["infer"]["per_s"] > 0
+        amp = rows[("spconv", "amp-bfloat16")]
+        assert not amp["available"] and "bfloat16" in amp["reason"]
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    from PIL import Image
+
+    with Image.open(png) as img:
+        assert img.size[0] >= 400 and img.size[1] >= 200
+
+
+def test_bench_backend_table_and_ops_mode(tiny_scan: Path) -> None:
+    proc = run_cli(
+        "bench-backend", "--backend", "native", "--model", "minkunet-18-w16", "--scan", str(tiny_scan),
+        "--voxel-size", "0.4", "--repeats", "1", "--warmup", "0", timeout=300,
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "native" in proc.stdout and "train it/s" in proc.stdout
+    ops = run_cli(
+        "bench-backend", "--ops", "subm_k3", "--dtypes", "float32", "--scan", str(tiny_scan), "--voxel-size", "0.3",
+        "--repeats", "1", "--warmup", "0", "--json", timeout=300,
+    )
+    assert ops.returncode == 0, ops.stderr[-3000:]
+    assert json.loads(ops.stdout)["schema"] == "lidarseg.bench-ops/1"
+
+
+def test_unknown_backend_is_refused_cleanly(tiny_scan: Path) -> None:
+    proc = run_cli("bench-backend", "--backend", "nope", "--scan", str(tiny_scan), "--model", "minkunet-18-w16")
+    assert proc.returncode != 0
+    assert "nope" in proc.stderr
