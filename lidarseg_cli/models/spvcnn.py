@@ -1,0 +1,274 @@
+"""SPVCNN: MinkUNet-18 voxel branch + a point branch fused at three depths (Tang et al., ECCV 2020).
+
+Shape (SPEC §2): voxelize (floor, features = scatter-mean of the points' x, y, z, intensity) → the
+MinkUNet stem → points take the stem features (trilinear voxel→point) → voxels take the points'
+mean (scatter-mean point→voxel) → the four MinkUNet encoder stages → fusion 1 at the bottleneck →
+decoder stages 1–2 → fusion 2 → decoder stages 3–4 → final voxel→point + point MLP 3 → ``Linear``
+head on the point features. A fusion is ``points = trilinear(voxels) + MLP(points)`` with an
+``Linear-BN-ReLU`` MLP (base→C_bottleneck, C_bottleneck→C_dec2, C_dec2→C_last), then
+``voxels = dropout_0.3(scatter_mean(points))``.
+
+The voxel branch *is* :class:`~lidarseg_cli.models.minkunet.MinkUNetBackbone` (imported, its stages
+called one by one), so SPVCNN and MinkUNet-18 share parameter names below ``backbone.``.
+
+Trilinear interpolation samples each voxel at its centre (``centered=True`` of
+:func:`~lidarseg_cli.backends.points.devoxelize_trilinear`): the voxels are floor-quantised here, so
+the centre is the point-free geometric sample location at every stride; missing neighbours get
+zero weight and the rest are renormalised.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+from torch import nn
+
+from lidarseg_cli.backends.base import SparseBackend, SparseTensor
+from lidarseg_cli.backends.points import Voxelization, devoxelize_trilinear, pack_keys, voxelize
+from lidarseg_cli.data.batch import PointBatch
+from lidarseg_cli.errors import ConfigError, DataError
+from lidarseg_cli.models.api import ModelFamily
+from lidarseg_cli.models.losses import cross_entropy
+from lidarseg_cli.models.minkunet import (
+    CONFIGS,
+    MinkUNetBackbone,
+    MinkUNetConfig,
+    _BackendRef,
+    _cap_voxels,
+    _default_backend,
+)
+from lidarseg_cli.models.scatter import scatter_mean
+
+__all__ = ["SPVCNN", "PointContext", "family", "point_mlp", "spvcnn_w16", "spvcnn_w20", "spvcnn_w32"]
+
+
+def point_mlp(in_channels: int, out_channels: int) -> nn.Sequential:
+    """``Linear → BatchNorm1d → ReLU`` on point features."""
+    return nn.Sequential(nn.Linear(in_channels, out_channels), nn.BatchNorm1d(out_channels), nn.ReLU(inplace=True))
+
+
+@dataclass
+class PointContext:
+    """The points of the point branch: positions, scan, stride-1 voxel of each, and the voxel grid."""
+
+    xyz: torch.Tensor
+    batch_index: torch.Tensor
+    voxels: Voxelization
+
+    @property
+    def point_coords(self) -> torch.Tensor:
+        """``(batch, i, j, k)`` of every point's stride-1 voxel, ``[N, 4]`` int64."""
+        return self.voxels.coords[self.voxels.inverse].to(torch.int64)
+
+    def level_index(self, x: SparseTensor) -> torch.Tensor:
+        """Index ``[N]`` of every point's voxel among the sites of ``x`` (at ``x.stride``)."""
+        coords = self.point_coords
+        stride = coords.new_tensor(x.stride)
+        query = pack_keys(torch.cat([coords[:, :1], torch.div(coords[:, 1:], stride, rounding_mode="floor")], 1))
+        table, order = torch.sort(pack_keys(x.coords))
+        pos = torch.searchsorted(table, query).clamp_max(max(table.numel() - 1, 0))
+        if table.numel() == 0 or not bool((table[pos] == query).all()):
+            raise RuntimeError(f"a point's voxel is missing from the stride-{x.stride} level")
+        return order[pos]
+
+
+def voxel_to_point(x: SparseTensor, ctx: PointContext) -> torch.Tensor:
+    """Trilinear interpolation ``[N, C]`` of ``x``'s features at the points (8 neighbouring voxels)."""
+    return devoxelize_trilinear(
+        x.feats,
+        x.coords,
+        ctx.xyz,
+        ctx.voxels.voxel_size,
+        ctx.voxels.grid_min,
+        ctx.batch_index,
+        stride=x.stride,
+        centered=True,
+    )
+
+
+def point_to_voxel(x: SparseTensor, point_feats: torch.Tensor, ctx: PointContext) -> SparseTensor:
+    """``x``'s sites with features replaced by the mean of the point features inside each voxel."""
+    return x.replace(scatter_mean(point_feats, ctx.level_index(x), x.num_sites))
+
+
+class SPVCNN(nn.Module):
+    """Point-voxel segmentor: logits ``[N, num_classes]`` for every point, from point features.
+
+    :meth:`forward` covers every point; :meth:`forward_train` applies the training voxel cap
+    (``max_voxels`` per scan, training mode only) and returns the logits of the kept points with
+    their indices into the batch. The backend comes from the call, else construction, else native.
+    """
+
+    def __init__(
+        self,
+        config: MinkUNetConfig,
+        num_classes: int,
+        *,
+        voxel_size: float = 0.05,
+        max_voxels: int | None = None,
+        dropout: float = 0.3,
+        backend: SparseBackend | None = None,
+        variant: str = "",
+    ) -> None:
+        super().__init__()
+        if config.block != "basic":
+            raise ConfigError("SPVCNN's voxel branch is a basic-block MinkUNet")
+        self.config = config
+        self.num_classes = num_classes
+        self.voxel_size = float(voxel_size)
+        self.max_voxels = max_voxels
+        self.variant = variant
+        self._backend = _BackendRef(backend)
+        self.backbone = MinkUNetBackbone(config)
+        bottleneck, dec2, last = config.encoder_channels[-1], config.decoder_channels[1], config.decoder_channels[-1]
+        self.point_transforms = nn.ModuleList(
+            [point_mlp(config.base, bottleneck), point_mlp(bottleneck, dec2), point_mlp(dec2, last)]
+        )
+        self.dropout = nn.Dropout(dropout)
+        self.head = nn.Linear(last, num_classes)
+
+    @property
+    def backend(self) -> SparseBackend | None:
+        """The backend given at construction (``None``: resolved at call time)."""
+        return self._backend.backend
+
+    @backend.setter
+    def backend(self, backend: SparseBackend | None) -> None:
+        self._backend = _BackendRef(backend)
+
+    def voxelize(self, batch: PointBatch) -> Voxelization:
+        """The batch's voxel grid at ``voxel_size`` (floor, minus each scan's minimum; sorted)."""
+        if batch.points.ndim != 2 or batch.points.shape[1] < self.config.in_channels:
+            raise DataError(
+                f"SPVCNN needs {self.config.in_channels} point features, the batch has {tuple(batch.points.shape)}"
+            )
+        return voxelize(batch.points[:, :3], self.voxel_size, batch.batch_index)
+
+    def _fuse(
+        self, x: SparseTensor, point_feats: torch.Tensor, ctx: PointContext, stage: int
+    ) -> tuple[SparseTensor, torch.Tensor]:
+        point_feats = voxel_to_point(x, ctx) + self.point_transforms[stage](point_feats)
+        x = point_to_voxel(x, point_feats, ctx)
+        return x.replace(self.dropout(x.feats)), point_feats
+
+    def forward_points(
+        self,
+        points: torch.Tensor,
+        batch_index: torch.Tensor,
+        voxels: Voxelization,
+        backend: SparseBackend | None = None,
+    ) -> torch.Tensor:
+        """Logits ``[N, num_classes]`` of ``points`` (one row per point of ``voxels.inverse``)."""
+        if backend is None:
+            backend = self.backend if self.backend is not None else _default_backend()
+        ctx = PointContext(points[:, :3], batch_index, voxels)
+        feats = scatter_mean(points[:, : self.config.in_channels].float(), voxels.inverse, voxels.num_voxels)
+        net = self.backbone
+        x = net.stem(backend.sparse_tensor(voxels.coords, feats))
+        point_feats = voxel_to_point(x, ctx)
+        x = point_to_voxel(x, point_feats, ctx)
+        skips = [x]
+        for stage in net.encoder:
+            x = stage(x)
+            skips.append(x)
+        skips.pop()
+        x, point_feats = self._fuse(x, point_feats, ctx, 0)
+        for i, stage in enumerate(net.decoder):
+            x = stage(x, skips.pop())
+            if i == 1:
+                x, point_feats = self._fuse(x, point_feats, ctx, 1)
+        point_feats = voxel_to_point(x, ctx) + self.point_transforms[2](point_feats)
+        return self.head(point_feats)
+
+    def forward(self, batch: PointBatch, backend: SparseBackend | None = None) -> torch.Tensor:
+        """Logits ``[N, num_classes]`` for every point of ``batch``, in the batch's point order."""
+        voxels = self.voxelize(batch)
+        return self.forward_points(batch.points, batch.batch_index, voxels, backend)
+
+    def forward_train(
+        self, batch: PointBatch, backend: SparseBackend | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(logits [M, C], point_index [M])`` after the training voxel cap (all points without one)."""
+        voxels = self.voxelize(batch)
+        batch_index = batch.batch_index
+        if self.training and self.max_voxels is not None:
+            voxels, point_index = _cap_voxels(voxels, self.max_voxels)
+        else:
+            point_index = torch.arange(batch.points.shape[0], device=batch.points.device)
+        return self.forward_points(batch.points[point_index], batch_index[point_index], voxels, backend), point_index
+
+    def loss(self, logits: torch.Tensor, labels: torch.Tensor) -> torch.Tensor:
+        """Cross-entropy over points whose label is not ignored (0 if there are none)."""
+        return cross_entropy(logits, labels)
+
+    def training_loss(self, batch: PointBatch, backend: SparseBackend | None = None) -> torch.Tensor:
+        """One supervised step's loss: :meth:`forward_train` then :meth:`loss` on the kept points."""
+        if batch.labels is None:
+            raise DataError("a training batch needs labels")
+        logits, point_index = self.forward_train(batch, backend)
+        return self.loss(logits, batch.labels[point_index])
+
+    def extra_repr(self) -> str:
+        return f"variant={self.variant!r}, num_classes={self.num_classes}, voxel_size={self.voxel_size}"
+
+
+_OPTIONS = ("voxel_size", "max_voxels", "dropout", "backend")
+
+
+def _is_positive_int(value: object) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool) and value >= 1
+
+
+def _build(variant: str, num_classes: int, options: dict[str, Any]) -> SPVCNN:
+    unknown = sorted(set(options) - set(_OPTIONS))
+    if unknown:
+        raise ConfigError(
+            f"unknown SPVCNN option(s): {', '.join(unknown)}", hint=f"valid options: {', '.join(_OPTIONS)}"
+        )
+    if not _is_positive_int(num_classes):
+        raise ConfigError(f"num_classes must be a positive integer, got {num_classes!r}")
+    voxel_size = options.get("voxel_size", 0.05)
+    if isinstance(voxel_size, bool) or not isinstance(voxel_size, (int, float)) or not voxel_size > 0:
+        raise ConfigError(f"voxel_size must be a positive number of metres, got {voxel_size!r}")
+    max_voxels = options.get("max_voxels")
+    if max_voxels is not None and not _is_positive_int(max_voxels):
+        raise ConfigError(f"max_voxels must be a positive integer or None, got {max_voxels!r}")
+    dropout = options.get("dropout", 0.3)
+    if isinstance(dropout, bool) or not isinstance(dropout, (int, float)) or not 0 <= dropout < 1:
+        raise ConfigError(f"dropout must be in [0, 1), got {dropout!r}")
+    return SPVCNN(
+        CONFIGS[f"18-{variant}"],
+        num_classes,
+        voxel_size=float(voxel_size),
+        max_voxels=max_voxels,
+        dropout=float(dropout),
+        backend=options.get("backend"),
+        variant=variant,
+    )
+
+
+def spvcnn_w16(num_classes: int = 19, **options: Any) -> SPVCNN:
+    """SPVCNN-W16: MinkUNet-18-W16 voxel branch + point MLPs 16→128→64→48 (5,449,267 params, 19 classes)."""
+    return _build("w16", num_classes, options)
+
+
+def spvcnn_w20(num_classes: int = 19, **options: Any) -> SPVCNN:
+    """SPVCNN-W20: MinkUNet-18-W20 voxel branch + point MLPs 20→163→81→61 (8,793,617 params, 19 classes)."""
+    return _build("w20", num_classes, options)
+
+
+def spvcnn_w32(num_classes: int = 19, **options: Any) -> SPVCNN:
+    """SPVCNN-W32: MinkUNet-18-W32 voxel branch + point MLPs 32→256→128→96 (21,778,003 params, 19 classes)."""
+    return _build("w32", num_classes, options)
+
+
+family = ModelFamily(
+    name="spvcnn",
+    representation="voxel",
+    variants={"w16": spvcnn_w16, "w20": spvcnn_w20, "w32": spvcnn_w32},
+    description="Sparse point-voxel CNN (MinkUNet-18 + point branch); options: " + ", ".join(_OPTIONS),
+    default_variant="w32",
+)
+"""The SPVCNN family, registered as the ``spvcnn`` entry point of ``lidarseg.models``."""
