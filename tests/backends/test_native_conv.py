@@ -204,3 +204,59 @@ def test_deterministic_mode_is_bitwise_reproducible_and_equal_in_value():
     c = run(be)
     torch.testing.assert_close(a[0], c[0], rtol=1e-5, atol=1e-5)
     torch.testing.assert_close(a[1], c[1], rtol=1e-5, atol=1e-5)
+
+
+SUBM = {"kernel_size": (3, 3, 3), "stride": (1, 1, 1), "padding": (0, 0, 0), "transposed": False}
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32, torch.bfloat16])
+def test_backward_reuses_the_forward_gather_only_while_it_is_valid(dtype):
+    """The backward takes the forward's gathered inputs when no conv ran in between, else re-gathers."""
+    from lidarseg_cli.backends.native.conv import WORKSPACE
+
+    be, coords, feats = make_input(n=1500, extent=14, cin=5, seed=12)
+    w = rand_weight((3, 3, 3), 5, 6) / 5
+    g = torch.Generator().manual_seed(13)
+    upstream = torch.randn(coords.shape[0], 6, generator=g, dtype=torch.float64)
+    fd, wd = feats.clone().requires_grad_(), w.clone().requires_grad_()
+    ref = dense_subm(coords, fd, wd, (3, 3, 3))
+    ref_grads = torch.autograd.grad(ref, (fd, wd), upstream)
+    tol = 1e-10 if dtype == torch.float64 else (1e-4 if dtype == torch.float32 else 3e-2)
+    for intervene in (False, True):
+        fs = feats.to(dtype).requires_grad_()
+        ws = w.to(dtype).requires_grad_()
+        x = be.sparse_tensor(coords, fs)
+        y = be.conv3d(x, ws, None, **SUBM)
+        assert WORKSPACE.holds("in", fs, y_map(be, x), fs)
+        if intervene:  # another conv overwrites the workspace: the backward must gather again
+            be.conv3d(be.sparse_tensor(coords, fs.detach() * 2), ws.detach(), None, **SUBM)
+            assert not WORKSPACE.holds("in", fs, y_map(be, x), fs)
+        gs = torch.autograd.grad(y.feats, (fs, ws), upstream.to(dtype))
+        torch.testing.assert_close(y.feats.double(), ref.detach(), rtol=tol, atol=tol * 10)
+        for a, b in zip(gs, ref_grads, strict=True):
+            assert float((a.double() - b).norm() / b.norm()) < tol
+
+
+def y_map(be: NativeBackend, x):
+    """The cached submanifold 3³ map of ``x``."""
+    return be.kernel_map(x, (3, 3, 3), (1, 1, 1), (0, 0, 0), False)[0]
+
+
+def test_deterministic_backward_with_gather_reuse_is_bitwise_stable():
+    """Reuse (forward → backward) and re-gather (an unrelated conv in between) agree bitwise."""
+    _be, coords, feats = make_input(n=2500, extent=18, cin=8, seed=14, dtype=torch.float32)
+    det = NativeBackend(deterministic=True)
+    w = rand_weight((3, 3, 3), 8, 8, dtype=torch.float32)
+
+    def run(intervene: bool) -> tuple[torch.Tensor, torch.Tensor]:
+        f = feats.clone().requires_grad_()
+        wr = w.clone().requires_grad_()
+        y = det.conv3d(det.sparse_tensor(coords, f), wr, None, **SUBM).feats
+        if intervene:
+            det.conv3d(det.sparse_tensor(coords, feats + 1), w, None, **SUBM)
+        y.square().sum().backward()
+        assert f.grad is not None and wr.grad is not None
+        return f.grad, wr.grad
+
+    a, b = run(False), run(True)
+    assert torch.equal(a[0], b[0]) and torch.equal(a[1], b[1])

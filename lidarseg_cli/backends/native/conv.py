@@ -19,23 +19,44 @@ from lidarseg_cli.backends.native.kernel_map import KernelMap
 
 
 class Workspace:
-    """Grow-only scratch buffers keyed by (slot, dtype, device); views are handed out, never kept."""
+    """Grow-only scratch buffers keyed by (slot, dtype, device); views are handed out, never kept.
+
+    The forward and the backward share the slots ``"in"`` (``C_in`` wide) and ``"out"`` (``C_out``
+    wide), so one model needs two buffers per dtype whatever its depth, and their pages stay
+    mapped. ``tag``/``holds`` let the backward skip re-gathering the inputs the forward left in
+    ``"in"`` when no other convolution ran in between (e.g. the last layer of a network).
+    """
 
     def __init__(self) -> None:
         self._buffers: dict[tuple[str, torch.dtype, torch.device], torch.Tensor] = {}
+        self._tags: dict[tuple[str, torch.dtype, torch.device], tuple[Any, ...]] = {}
 
     def get(self, slot: str, rows: int, cols: int, like: torch.Tensor) -> torch.Tensor:
         need = rows * cols
         key = (slot, like.dtype, like.device)
+        self._tags.pop(key, None)  # whoever asks for a slot overwrites it
         buf = self._buffers.get(key)
         if buf is None or buf.numel() < need:
             buf = torch.empty(need + need // 4 + 1024, dtype=like.dtype, device=like.device)
             self._buffers[key] = buf
         return buf[:need].view(rows, cols)
 
+    def tag(self, slot: str, like: torch.Tensor, km: KernelMap, src: torch.Tensor) -> None:
+        """Record that slot ``slot`` holds ``src[km.in_idx]`` (strong references: no id reuse)."""
+        self._tags[(slot, like.dtype, like.device)] = (km, src, src.data_ptr(), src._version, src.shape)
+
+    def holds(self, slot: str, like: torch.Tensor, km: KernelMap, src: torch.Tensor) -> bool:
+        """Whether slot ``slot`` still holds ``src[km.in_idx]`` exactly as tagged."""
+        t = self._tags.get((slot, like.dtype, like.device))
+        return (
+            t is not None and t[0] is km and t[2] == src.data_ptr() and t[3] == src._version
+            and t[4] == src.shape and t[1].dtype == src.dtype
+        )
+
     def clear(self) -> None:
         """Free every buffer (e.g. after a benchmark or before a memory-heavy phase)."""
         self._buffers.clear()
+        self._tags.clear()
 
     @property
     def nbytes(self) -> int:
@@ -54,18 +75,24 @@ def _scatter(out: torch.Tensor, index: torch.Tensor, src: torch.Tensor, km: Kern
 
 
 def conv_forward(feats: torch.Tensor, weight: torch.Tensor, km: KernelMap, deterministic: bool) -> torch.Tensor:
-    """``Y [n_out, C_out]`` of the map ``km`` with canonical weight ``[K, C_in, C_out]`` (no autograd)."""
+    """``Y [n_out, C_out]`` of the map ``km`` with canonical weight ``[K, C_in, C_out]`` (no autograd).
+
+    The centre (identity) offset initialises the output with one dense GEMM (no memset, no
+    gather/scatter); the other offsets are gathered once, multiplied segment by segment into a
+    reused workspace and scattered with one ``index_add_``.
+    """
     cin, cout = int(weight.shape[1]), int(weight.shape[2])
     centre = km.centre
     out = torch.mm(feats, weight[centre]) if centre is not None else feats.new_zeros(km.n_out, cout)
     pairs = int(km.in_idx.numel())
     if pairs:
-        gathered = WORKSPACE.get("fwd_in", pairs, cin, feats)
+        gathered = WORKSPACE.get("in", pairs, cin, feats)
         torch.index_select(feats, 0, km.in_idx, out=gathered)
-        prod = WORKSPACE.get("fwd_out", pairs, cout, feats)
+        prod = WORKSPACE.get("out", pairs, cout, feats)
         for k, start, count in km.segments:
             torch.mm(gathered[start : start + count], weight[k], out=prod[start : start + count])
         _scatter(out, km.out_idx, prod, km, deterministic)
+        WORKSPACE.tag("in", feats, km, feats)
     return out
 
 
@@ -78,24 +105,41 @@ def conv_backward(
     need_x: bool,
     need_w: bool,
 ) -> tuple[torch.Tensor | None, torch.Tensor | None]:
-    """Gradients ``(dX, dW)`` of :func:`conv_forward`; skipped ones are ``None``."""
-    cin = int(weight.shape[1])
+    """Gradients ``(dX, dW)`` of :func:`conv_forward`; skipped ones are ``None``.
+
+    ``dY`` is gathered once (``"out"`` slot) and serves both ``dW_k = X[in_k]ᵀ·dY[out_k]`` and
+    ``dX[in_k] += dY[out_k]·W_kᵀ``; the gathered inputs (``"in"`` slot, reused from the forward
+    when still there) are overwritten segment by segment with the ``dX`` products once their
+    ``dW`` is done, then scattered with one ``index_add_``.
+    """
+    cin, cout = int(weight.shape[1]), int(weight.shape[2])
     grad = grad.contiguous()
     dx = dw = None
+    centre = km.centre
     if need_x:
-        centre = km.centre
         dx = torch.mm(grad, weight[centre].t()) if centre is not None else feats.new_zeros(km.n_in, cin)
     if need_w:
-        dw = torch.zeros_like(weight)
-        if km.centre is not None:
-            torch.mm(feats.t(), grad, out=dw[km.centre])
+        dw = torch.empty_like(weight)
+        done = {k for k, _, _ in km.segments}
+        if centre is not None:
+            torch.mm(feats.t(), grad, out=dw[centre])
+            done.add(centre)
+        for k in range(int(weight.shape[0])):
+            if k not in done:
+                dw[k].zero_()
     pairs = int(km.in_idx.numel())
     if pairs and (need_x or need_w):
-        g_out = WORKSPACE.get("bwd_out", pairs, int(weight.shape[2]), grad)
-        torch.index_select(grad, 0, km.out_idx, out=g_out)
-        g_in = WORKSPACE.get("bwd_in", pairs, cin, grad)
+        g_in = None
         if need_w:
-            torch.index_select(feats, 0, km.in_idx, out=g_in)
+            reuse = WORKSPACE.holds("in", feats, km, feats)
+            if reuse:  # the forward's gather is still in the slot: take it without re-gathering
+                g_in = WORKSPACE.get("in", pairs, cin, feats)
+        g_out = WORKSPACE.get("out", pairs, cout, grad)
+        torch.index_select(grad, 0, km.out_idx, out=g_out)
+        if g_in is None:
+            g_in = WORKSPACE.get("in", pairs, cin, grad)
+            if need_w:
+                torch.index_select(feats, 0, km.in_idx, out=g_in)
         for k, start, count in km.segments:
             rows = slice(start, start + count)
             if dw is not None:

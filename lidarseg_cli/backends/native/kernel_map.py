@@ -71,7 +71,8 @@ def build_submanifold(
 
     Offsets sharing ``(d0, d1)`` are answered by one ``searchsorted`` for the lowest ``d2`` followed
     by a walk through the sorted keys (the neighbours along the last axis are adjacent there), so
-    a 3³ kernel needs 5 searches instead of 26. ``keys``/``assume_sorted`` let callers pass the
+    a 3³ kernel needs 5 searches instead of 26; the walk runs for all rows at once (vectorised, a
+    few dozen tensor ops whatever the kernel). ``keys``/``assume_sorted`` let callers pass the
     packed keys they already have (e.g. from ``torch.unique``).
     """
     n = int(coords.shape[0])
@@ -92,26 +93,22 @@ def build_submanifold(
     rows = rows[: centre // k2 + 1]  # rows holding kernel indices below the centre
     deltas = torch.tensor([offset_key((a - r0, b - r1, -r2)) for a, b in rows], dtype=torch.int64, device=device)
     low = keys[None, :] + deltas[:, None]  # [R, N], every row sorted
-    pos = torch.searchsorted(keys, low)
-    srcs: list[torch.Tensor] = []
-    dsts: list[torch.Tensor] = []
-    counts: list[int] = []
+    p = torch.searchsorted(keys, low)
+    # walk along the last axis for all rows at once: candidate t of row r sits at p + (#hits before t)
+    cand: list[torch.Tensor] = []
+    hits: list[torch.Tensor] = []
     last = n - 1
-    for r in range(len(rows)):
-        p = pos[r]
-        for t in range(k2):
-            kidx = r * k2 + t
-            if kidx >= centre:
-                break
-            hit = keys[p.clamp(max=last)] == low[r] + t
-            dst = hit.nonzero().squeeze(1)
-            srcs.append(p[dst])
-            dsts.append(dst)
-            counts.append(int(dst.numel()))
-            if t + 1 < k2:
-                p = p + hit
-    src = torch.cat(srcs)
-    dst = torch.cat(dsts)
+    for t in range(k2):
+        hit = keys[p.clamp(max=last)] == low + t
+        cand.append(p)
+        hits.append(hit)
+        if t + 1 < k2:
+            p = p + hit
+    mask = torch.stack(hits, 1).reshape(len(rows) * k2, n)[:centre]  # row = kernel index
+    pos = torch.stack(cand, 1).reshape(len(rows) * k2, n)[:centre]
+    counts = mask.sum(1).tolist()
+    dst = mask.nonzero()[:, 1]
+    src = pos[mask]
     if perm is not None:
         src, dst = perm[src], perm[dst]
     half_pairs = int(src.numel())
