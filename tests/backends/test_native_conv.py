@@ -260,3 +260,19 @@ def test_deterministic_backward_with_gather_reuse_is_bitwise_stable():
 
     a, b = run(False), run(True)
     assert torch.equal(a[0], b[0]) and torch.equal(a[1], b[1])
+
+
+def test_forward_under_inference_mode() -> None:
+    """Evaluation runs under torch.inference_mode: inference tensors carry no version counter."""
+    from lidarseg_cli.backends import nn as snn
+    from lidarseg_cli.backends.native import backend
+
+    gen = torch.Generator().manual_seed(0)
+    coords = torch.unique(torch.randint(0, 6, (60, 3), generator=gen), dim=0)
+    coords = torch.cat([torch.zeros(len(coords), 1, dtype=coords.dtype), coords], 1).int()
+    conv = snn.Conv3d(3, 5, 3)
+    feats = torch.randn(len(coords), 3, generator=gen)
+    expected = conv(backend.sparse_tensor(coords, feats)).feats
+    with torch.inference_mode():
+        got = conv(backend.sparse_tensor(coords, feats)).feats
+    torch.testing.assert_close(got, expected)

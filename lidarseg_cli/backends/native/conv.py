@@ -92,7 +92,8 @@ def conv_forward(feats: torch.Tensor, weight: torch.Tensor, km: KernelMap, deter
         for k, start, count in km.segments:
             torch.mm(gathered[start : start + count], weight[k], out=prod[start : start + count])
         _scatter(out, km.out_idx, prod, km, deterministic)
-        WORKSPACE.tag("in", feats, km, feats)
+        if not feats.is_inference():  # inference tensors have no version counter, and no backward follows
+            WORKSPACE.tag("in", feats, km, feats)
     return out
 
 
