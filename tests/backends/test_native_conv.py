@@ -274,5 +274,5 @@ def test_forward_under_inference_mode() -> None:
     feats = torch.randn(len(coords), 3, generator=gen)
     expected = conv(backend.sparse_tensor(coords, feats)).feats
     with torch.inference_mode():
-        got = conv(backend.sparse_tensor(coords, feats)).feats
+        got = conv(backend.sparse_tensor(coords, feats.clone())).feats  # an inference tensor
     torch.testing.assert_close(got, expected)
