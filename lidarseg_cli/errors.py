@@ -19,6 +19,7 @@ class ExitCode(IntEnum):
     DATA = 4
     BACKEND = 5
     PLUGIN = 6
+    DISTRIBUTED = 7
     INTERRUPTED = 130
 
 
@@ -71,6 +72,12 @@ class PluginError(LidarsegError):
     """A plugin that failed to load, raised only in strict mode."""
 
     exit_code = ExitCode.PLUGIN
+
+
+class DistributedError(LidarsegError):
+    """Another rank of a distributed run failed, died, hung or diverged from this one."""
+
+    exit_code = ExitCode.DISTRIBUTED
 
 
 class NotBuiltError(UsageError):

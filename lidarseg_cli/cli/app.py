@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import sys
 import traceback
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Annotated
 
 import typer
@@ -16,7 +16,7 @@ from lidarseg_cli.errors import ExitCode, LidarsegError
 EXIT_CODES_HELP = (
     "Exit codes: 0 ok · 2 usage error or capability not built yet · 3 invalid preset/config · "
     "4 data missing or malformed · 5 backend/device unavailable · 6 plugin failure "
-    "(LIDARSEG_STRICT_PLUGINS=1) · 130 interrupted."
+    "(LIDARSEG_STRICT_PLUGINS=1) · 7 another rank of a distributed run failed or timed out · 130 interrupted."
 )
 
 
@@ -25,6 +25,8 @@ class State:
     """Per-invocation settings of the root command."""
 
     debug: bool = False
+    argv: list[str] = field(default_factory=list)
+    """The command line (``train --nproc`` starts its ranks with it)."""
 
 
 app = typer.Typer(
@@ -76,7 +78,7 @@ def _fail(message: str) -> None:
 def main(argv: list[str] | None = None) -> int:
     """Run the CLI and turn every failure into its documented exit code (never a stray traceback)."""
     args = sys.argv[1:] if argv is None else argv
-    state = State(debug="--debug" in args)
+    state = State(debug="--debug" in args, argv=list(args))
     try:
         result = app(args=args, prog_name="lidarseg", standalone_mode=False, obj=state)
     except LidarsegError as exc:

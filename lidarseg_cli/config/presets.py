@@ -103,6 +103,8 @@ def load_preset(name: str, registry: PluginRegistry | None = None) -> tuple[Pres
     registry = registry or PluginRegistry()
     path = Path(name)
     if name.endswith(".toml") or path.is_file():
+        if path.is_dir():
+            raise ConfigError(f"preset {name} is a directory, not a TOML file", hint="pass the preset's .toml file")
         if not path.is_file():
             raise ConfigError(f"preset file {name} does not exist", hint="check the path")
         return PresetInfo(path.stem, "file", str(path), ""), _read_toml(path, str(path))

@@ -119,6 +119,47 @@ class EvalConfig(_Section):
     tta_translations: list[tuple[float, float, float]] = Field(default_factory=list)
 
 
+class SemiConfig(_Section):
+    """Label-efficient training (SPEC §5): a labelled subset, an EMA teacher and an SSL method.
+
+    ``method = "none"`` with ``labeled_fraction`` set trains supervised-only on the labelled subset
+    (the baseline of the SSL rows); ``labeled_fraction = None`` labels every training scan (with
+    an SSL method the same scans are also used without labels, e.g. for ScribbleKITTI).
+    """
+
+    method: Literal["none", "meanteacher", "lasermix", "frustummix"] = Field(
+        "none", description="none = supervised only; meanteacher = consistency; lasermix/frustummix = mixing SSL"
+    )
+    labeled_fraction: float | None = Field(
+        None, gt=0, le=1, description="fraction of the training scans that keep their labels (None = all)"
+    )
+    labeled_seed: int = Field(0, ge=0, description="seed of the uniformly sampled labelled subset")
+    ema_momentum: float = Field(0.99, ge=0, lt=1, description="teacher = m * teacher + (1 - m) * student")
+    confidence: float = Field(
+        0.9, ge=0, le=1, description="teacher softmax below this -> pseudo-label ignored (also masks MeanTeacher)"
+    )
+    consistency_weight: float = Field(1.0, ge=0, description="weight of the unlabelled (mix / consistency) loss")
+    unlabeled_batch_size: int | None = Field(
+        None, ge=1, description="unlabelled scans per step (None = train.batch_size)"
+    )
+    warmup_steps: int = Field(0, ge=0, description="the unlabelled loss weight ramps linearly from 0 over these steps")
+    fill_ignored: bool = Field(
+        False, description="mixing SSL: teacher pseudo-labels also for ignored points of labelled scans (scribbles)"
+    )
+    mix_params: dict[str, Any] = Field(
+        default_factory=dict, description="parameters of the lasermix / frustummix transform (sensor defaults if empty)"
+    )
+    eval_model: Literal["teacher", "student"] = Field(
+        "teacher", description="which network validation, eval and infer use (when a teacher exists)"
+    )
+
+    @model_validator(mode="after")
+    def _check(self) -> SemiConfig:
+        if self.mix_params and self.method not in ("lasermix", "frustummix"):
+            raise ValueError("semi.mix_params only applies to method = 'lasermix' or 'frustummix'")
+        return self
+
+
 class RunConfig(_Section):
     """Everything a run needs; one preset file describes one of these."""
 
@@ -129,3 +170,4 @@ class RunConfig(_Section):
     augmentations: list[AugmentationConfig] = Field(default_factory=list)
     train: TrainConfig = Field(default_factory=TrainConfig)
     eval: EvalConfig = Field(default_factory=EvalConfig)
+    semi: SemiConfig = Field(default_factory=SemiConfig)

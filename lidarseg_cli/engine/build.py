@@ -62,6 +62,8 @@ class RunParts:
     labels: LabelSpace
     train_set: Dataset[Any]
     val_set: Dataset[Any] | None
+    semi: Any = None
+    """The run's :class:`~lidarseg_cli.engine.semi.SemiSupervisor` when ``semi.*`` asks for one."""
 
 
 def label_space(cfg: DatasetConfig) -> LabelSpace:
@@ -133,6 +135,13 @@ def build_parts(config: RunConfig, backend: Any | None, *, with_val: bool = True
     labels = label_space(config.dataset)
     torch.manual_seed(config.train.seed)  # model initialisation is part of the seeded run
     model = build_model(config, labels.num_classes, backend)
-    train_set = augmented(build_split(config.dataset, "train"), config)
+    train_split = build_split(config.dataset, "train")
+    semi = None
+    if config.semi.method != "none" or config.semi.labeled_fraction is not None:
+        from lidarseg_cli.engine.semi import build_semi
+
+        train_set, semi = build_semi(config, train_split)  # labelled subset; unlabelled rest without labels
+    else:
+        train_set = augmented(train_split, config)
     val_set = build_split(config.dataset, config.eval.split) if with_val else None
-    return RunParts(model=model, labels=labels, train_set=train_set, val_set=val_set)
+    return RunParts(model=model, labels=labels, train_set=train_set, val_set=val_set, semi=semi)

@@ -96,3 +96,14 @@ def confusion_over(
     finally:
         model.train(was_training)
     return confusion
+
+
+def reduce_confusion(confusion: ConfusionMatrix, ctx: Any) -> ConfusionMatrix:
+    """The sum of every rank's confusion matrix (each rank scored its shard of the split), in place."""
+    if not ctx.enabled:
+        return confusion
+    from lidarseg_cli.engine.distributed import all_reduce_sum
+
+    total = all_reduce_sum(ctx, torch.from_numpy(confusion.matrix), "while summing the validation confusion")
+    confusion.matrix = total.cpu().numpy().astype(confusion.matrix.dtype)
+    return confusion

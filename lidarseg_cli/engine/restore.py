@@ -77,7 +77,10 @@ def restore(path: Path, *, overrides: list[str], backend: str | None, device: st
     backend_name = backend or config.backend.name
     sparse = load_backend(backend_name, dev, amp=amp) if _needs_backend(config) else None
     model = build_model(config, labels.num_classes, sparse)
-    ckpt.load_state_dict_checked(model, record["state_dict"], path)
+    from lidarseg_cli.engine.semi import teacher_state
+
+    state_dict = teacher_state(data, config)  # semi-supervised runs: the teacher unless semi.eval_model=student
+    ckpt.load_state_dict_checked(model, record["state_dict"] if state_dict is None else state_dict, path)
     model.to(dev).eval()
     return Restored(
         path=path,

@@ -8,6 +8,11 @@ scheduler and grad-scaler state, the step count and the torch/NumPy/Python RNG s
 
 Interrupts: the first Ctrl-C (or SIGTERM) finishes the current step, writes ``last.pt`` and raises
 :class:`TrainingInterrupted`; a second Ctrl-C aborts at once without saving.
+
+Distributed (``dist`` = a :class:`~lidarseg_cli.engine.distributed.DistContext` of several ranks):
+the loss runs under DistributedDataParallel, each step starts with a consensus all-reduce (failures,
+stop requests, loss weights), validation confusions are summed over ranks, and only rank 0 writes
+checkpoints (with every rank's RNG states), logs and progress. See :mod:`lidarseg_cli.engine.distributed`.
 """
 
 from __future__ import annotations
@@ -32,10 +37,12 @@ from lidarseg_cli.backends.base import WEIGHT_LAYOUT
 from lidarseg_cli.config.schema import RunConfig
 from lidarseg_cli.data.batch import PointBatch
 from lidarseg_cli.engine import checkpoint as ckpt
+from lidarseg_cli.engine import distributed
 from lidarseg_cli.engine.build import RunParts
-from lidarseg_cli.engine.evaluation import autocast, confusion_over
-from lidarseg_cli.engine.loader import TrainLoader, eval_loader
-from lidarseg_cli.errors import ConfigError, DataError
+from lidarseg_cli.engine.distributed import SINGLE, DistContext
+from lidarseg_cli.engine.evaluation import autocast, confusion_over, reduce_confusion
+from lidarseg_cli.engine.loader import TrainLoader, eval_loader, rank_seed, rank_shard
+from lidarseg_cli.errors import ConfigError, DataError, DistributedError, LidarsegError
 from lidarseg_cli.metrics.confusion import SegMetrics, compute_metrics
 
 LAST = "last.pt"
@@ -168,23 +175,36 @@ class Trainer:
         progress: bool = True,
         hooks: list[Hook] | None = None,
         console: Any = None,
+        dist: DistContext | None = None,
     ) -> None:
         self.config = config
         self.parts = parts
+        self.dist = dist or SINGLE
         self.model = parts.model.to(device)
+        if config.train.sync_bn and self.dist.enabled:
+            self.model = distributed.convert_sync_batchnorm(self.model)
+        self._ddp: nn.Module | None = None  # DistributedDataParallel around the loss, made by run()
+        self._agreed_stop = False
         self.labels = parts.labels
         self.work_dir = Path(work_dir)
         self.device = device
         self.backend_name = backend_name
         self.preset = preset
         self.resume = resume
-        self.progress = progress
+        self.progress = progress and self.dist.is_main
         self.hooks = list(hooks or [])
         self.console = console
         self.state = TrainState()
         t = config.train
         self.amp = bool(t.amp)
-        self.loader = TrainLoader(parts.train_set, batch_size=t.batch_size, seed=t.seed, num_workers=t.num_workers)
+        self.loader = TrainLoader(
+            parts.train_set,
+            batch_size=t.batch_size,
+            seed=t.seed,
+            num_workers=t.num_workers,
+            rank=self.dist.rank,
+            world_size=self.dist.world_size,
+        )
         self.steps_per_epoch = len(self.loader)
         self.total_steps = t.iterations if t.iterations is not None else (t.epochs or 1) * self.steps_per_epoch
         self.optimizer = self._optimizer()
@@ -192,6 +212,9 @@ class Trainer:
         self.scaler = torch.amp.GradScaler(device.type, enabled=self.amp and device.type == "cuda")
         self._stop = _StopFlag()
         self._tb: Any = None
+        self.semi: Any = getattr(parts, "semi", None)  # lidarseg_cli.engine.semi.SemiSupervisor
+        if self.semi is not None:
+            self.semi.attach(self)
 
     # -- construction ----------------------------------------------------------------------------
     def _optimizer(self) -> torch.optim.Optimizer:
@@ -219,9 +242,15 @@ class Trainer:
 
     # -- checkpoints -----------------------------------------------------------------------------
     def checkpoint_payload(self) -> dict[str, Any]:
-        """Everything needed to evaluate the model or continue the run (weights-only-safe)."""
+        """Everything needed to evaluate the model or continue the run (weights-only-safe).
+
+        Under DDP a collective (every rank's RNG states are gathered); ``{}`` on ranks other than 0.
+        """
+        ranks = self._rank_rng_states()
+        if not self.dist.is_main:
+            return {}
         cfg = self.config
-        return {
+        payload: dict[str, Any] = {
             "toolbox_version": ckpt.version(),
             "model": {
                 "family": cfg.model.family,
@@ -253,10 +282,32 @@ class Trainer:
                 "metrics": self.state.last_metrics,
             },
         }
+        payload["state"]["world_size"] = self.dist.world_size
+        if ranks is not None:
+            payload["state"]["rng"]["ranks"] = ranks
+        if self.semi is not None:  # teacher weights and the labelled subset
+            payload.update(self.semi.checkpoint_entries())
+        return payload
+
+    def _rank_rng_states(self) -> list[Any] | None:
+        """Every rank's RNG states, on rank 0 (``None`` for a single process)."""
+        if not self.dist.enabled:
+            return None
+        local = {**ckpt.rng_state(), "data": _data_rng().bit_generator.state}
+        return distributed.gather_to_main(self.dist, local, "while gathering RNG states for a checkpoint")
 
     def save(self, name: str = LAST, payload: dict[str, Any] | None = None) -> Path:
         path = self.work_dir / name
-        ckpt.save_checkpoint(payload or self.checkpoint_payload(), path)
+        if payload is None:
+            payload = self.checkpoint_payload()
+        if self.dist.is_main:
+            try:
+                ckpt.save_checkpoint(payload, path)
+            except OSError as exc:
+                raise DataError(
+                    f"cannot write checkpoint {path}: {exc.strerror or exc}",
+                    hint="free disk space or pass a writable --work-dir; the previous checkpoint is intact",
+                ) from exc
         if name not in self.state.checkpoints:
             self.state.checkpoints.append(name)
         self._emit("checkpoint")
@@ -264,7 +315,7 @@ class Trainer:
 
     def _restore(self) -> None:
         path = self.work_dir / LAST
-        data = ckpt.load_checkpoint(path)
+        data = self._load_for_resume(path)
         ckpt.check_compatible(
             data,
             path,
@@ -284,20 +335,50 @@ class Trainer:
                 f"--resume: {path} was written for {state['total_steps']} steps, this run has {self.total_steps}",
                 hint="the training split changed size; resume on the same data",
             )
+        if int(state.get("world_size", 1)) != self.dist.world_size:
+            raise ConfigError(
+                f"--resume: {path} was written by {state.get('world_size', 1)} process(es), this run has "
+                f"{self.dist.world_size}; the data order would differ",
+                hint="resume with the same number of processes (--nproc / torchrun --nproc-per-node x nodes)",
+            )
         ckpt.load_state_dict_checked(self.model, data["model"]["state_dict"], path)
+        if self.semi is not None:
+            self.semi.restore(data, path)
         self.optimizer.load_state_dict(state["optimizer"])
         self.scheduler.load_state_dict(state["scheduler"])
         self.scaler.load_state_dict(state["grad_scaler"])
         ckpt.set_rng_state(state["rng"])
         if "data" in state["rng"]:
             _data_rng().bit_generator.state = state["rng"]["data"]
+        if self.dist.enabled and state["rng"].get("ranks"):  # each rank continues its own streams
+            own = state["rng"]["ranks"][self.dist.rank]
+            ckpt.set_rng_state(own)
+            _data_rng().bit_generator.state = own["data"]
         self.state.step = int(state["step"])
         self.state.best_miou = -math.inf if state["best_miou"] is None else float(state["best_miou"])
         self.state.best_step = state["best_step"]
         self.state.last_loss = state["last_loss"]
         self.state.last_metrics = state["metrics"]
         self.state.checkpoints = [n for n in (LAST, BEST) if (self.work_dir / n).is_file()]
-        _truncate_log(self.work_dir / METRICS_LOG, self.state.step)
+        if self.dist.is_main:
+            _truncate_log(self.work_dir / METRICS_LOG, self.state.step)
+
+    def _load_for_resume(self, path: Path) -> dict[str, Any]:
+        """``last.pt``; under DDP read by rank 0 and broadcast (the other nodes need no copy)."""
+        if not self.dist.enabled:
+            return ckpt.load_checkpoint(path)
+        result: tuple[str, Any] = ("ok", None)
+        if self.dist.is_main:
+            try:
+                result = ("ok", ckpt.load_checkpoint(path))
+            except LidarsegError as exc:
+                result = ("error", exc.one_line())
+                distributed.broadcast_from_main(self.dist, result, "while sharing the checkpoint to resume")
+                raise
+        result = distributed.broadcast_from_main(self.dist, result, "while sharing the checkpoint to resume")
+        if result[0] == "error":
+            raise DistributedError(f"rank 0 could not resume: {result[1]}")
+        return result[1]
 
     # -- loop ------------------------------------------------------------------------------------
     def _emit(self, event: str) -> None:
@@ -305,6 +386,8 @@ class Trainer:
             hook(self, event)
 
     def _log(self, record: dict[str, Any]) -> None:
+        if not self.dist.is_main:
+            return
         _json_line(self.work_dir / METRICS_LOG, {"time": time.time(), **record})
         if self._tb is not None:
             prefix = record.get("type", "train")
@@ -313,7 +396,7 @@ class Trainer:
                     self._tb.add_scalar(f"{prefix}/{key}", value, record["step"])
 
     def _open_tensorboard(self) -> None:
-        if not self.config.train.tensorboard:
+        if not self.config.train.tensorboard or not self.dist.is_main:
             return
         try:
             from torch.utils.tensorboard import SummaryWriter
@@ -335,40 +418,94 @@ class Trainer:
             return model.loss(logits, batch.labels)
         return F.cross_entropy(logits.float(), batch.labels, ignore_index=self.labels.ignore_index)
 
-    def train_step(self, batch: PointBatch) -> float:
-        """One optimisation step; returns the loss."""
+    def _step_loss(self, batch: PointBatch) -> torch.Tensor:
+        """The loss of one training batch (what DistributedDataParallel runs as its forward)."""
+        return self._loss(batch) if self.semi is None else self.semi.loss(self, batch)
+
+    def train_step(self, batch: PointBatch | None, failure: LidarsegError | None = None) -> float:
+        """One optimisation step; returns the loss (under DDP: the loss of the whole global batch).
+
+        Under DDP two small consensus all-reduces frame the collective forward/backward: before it,
+        a rank whose batch failed (``failure``) makes every rank stop at this step; after the
+        backward, a failed or non-finite loss does (that rank back-propagates zeros meanwhile).
+        """
         self.model.train()
-        batch = batch.to(self.device)
         self.optimizer.zero_grad(set_to_none=True)
-        with autocast(self.device, self.amp):
-            loss = self._loss(batch)
-        loss = loss.float()
-        if not torch.isfinite(loss):
-            raise ConfigError(
-                f"the training loss became {loss.item()} at step {self.state.step + 1}",
-                hint="lower train.lr, or try --no-amp",
-            )
-        self.scaler.scale(loss).backward()
+        if failure is None and batch is not None:
+            try:
+                batch = batch.to(self.device)
+            except LidarsegError as exc:
+                failure = exc
+        if failure is not None and not self.dist.enabled:
+            raise failure
+        share = 1.0
+        if self.dist.enabled:
+            share = self._agree(batch, failure).weight_share
+        assert batch is not None
+        try:
+            with autocast(self.device, self.amp):
+                loss = (self._step_loss(batch) if self._ddp is None else self._ddp(batch)).float()
+            if not torch.isfinite(loss):
+                raise ConfigError(
+                    f"the training loss became {loss.item()} at step {self.state.step + 1}",
+                    hint="lower train.lr, or try --no-amp",
+                )
+        except LidarsegError as exc:
+            if not self.dist.enabled:
+                raise
+            failure, loss = exc, sum((p.sum() * 0.0 for p in self.model.parameters()), torch.zeros(()))
+        self.scaler.scale(loss * share).backward()
+        mean_loss = None
+        if self.dist.enabled:
+            mean_loss = self._agree(batch, failure, loss, after_backward=True).mean_loss
         if self.config.train.grad_clip is not None:
             self.scaler.unscale_(self.optimizer)
             nn.utils.clip_grad_norm_(self.model.parameters(), self.config.train.grad_clip)
         self.scaler.step(self.optimizer)
         self.scaler.update()
         self.scheduler.step()
-        return float(loss.item())
+        if self.semi is not None:  # EMA teacher update
+            self.semi.after_step(self)
+        return float(loss.item()) if mean_loss is None else mean_loss
+
+    def _agree(
+        self,
+        batch: PointBatch | None,
+        failure: LidarsegError | None,
+        loss: torch.Tensor | None = None,
+        *,
+        after_backward: bool = False,
+    ) -> distributed.Consensus:
+        """A step consensus; the weight is this rank's number of labelled points (the loss is their mean)."""
+        weight = 0.0
+        if failure is None and batch is not None:  # semi-supervised losses also cover unlabelled points
+            weight = distributed.labelled_points(batch, self.labels.ignore_index) if self.semi is None else 1.0
+        agreed = distributed.step_consensus(
+            self.dist,
+            step=self.state.step + 1,
+            failure=failure,
+            stop=self._stop.signum is not None,
+            weight=weight,
+            loss=0.0 if loss is None else float(loss.detach()),
+        )
+        if not after_backward:
+            self._agreed_stop = agreed.stop
+        return agreed
 
     def validate(self) -> SegMetrics | None:
         """Score the validation split and keep ``best.pt`` by mIoU."""
         if self.parts.val_set is None or len(self.parts.val_set) == 0:  # type: ignore[arg-type]
             return None
+        shard = rank_shard(self.parts.val_set, self.dist.rank, self.dist.world_size)  # summed over ranks below
         confusion = confusion_over(
-            self.model,
-            eval_loader(self.parts.val_set, batch_size=self.config.eval.batch_size),
+            self.model if self.semi is None else self.semi.eval_model(self.model),
+            eval_loader(shard, batch_size=self.config.eval.batch_size),
             num_classes=self.labels.num_classes,
             ignore_index=self.labels.ignore_index,
             device=self.device,
             amp=self.amp,
         )
+        confusion = reduce_confusion(confusion, self.dist)
         metrics = compute_metrics(confusion, self.labels.convention, self.labels.class_names)
         record = metrics.as_dict()
         self.state.last_metrics = record
@@ -390,7 +527,7 @@ class Trainer:
         return metrics
 
     def _say(self, text: str) -> None:
-        if self.console is not None:
+        if self.console is not None and self.dist.is_main:
             self.console.print(text, highlight=False)
 
     def _due_validation(self, step: int, end_of_epoch: bool) -> bool:
@@ -406,16 +543,21 @@ class Trainer:
         if self.resume:
             self._restore()
         else:
-            seed_everything(self.config.train.seed)
-            (self.work_dir / METRICS_LOG).unlink(missing_ok=True)
-        (self.work_dir / CONFIG_FILE).write_text(
-            json.dumps({"preset": self.preset, "config": self.config.model_dump(mode="json")}, indent=2) + "\n",
-            encoding="utf-8",
-        )
+            seed_everything(rank_seed(self.config.train.seed, self.dist.rank))  # augmentations differ per rank
+            if self.dist.is_main:
+                (self.work_dir / METRICS_LOG).unlink(missing_ok=True)
+        if self.dist.is_main:
+            (self.work_dir / CONFIG_FILE).write_text(
+                json.dumps({"preset": self.preset, "config": self.config.model_dump(mode="json")}, indent=2) + "\n",
+                encoding="utf-8",
+            )
+        if self.dist.enabled:
+            self._ddp = distributed.wrap(self.dist, self.model, self._step_loss, self.device)
         self._open_tensorboard()
         try:
             with self._stop.installed(), self._progress() as bar:
                 self._loop(bar)
+            distributed.barrier(self.dist, "at the end of training")
         finally:
             if self._tb is not None:
                 self._tb.close()
@@ -430,16 +572,19 @@ class Trainer:
             batches = self.loader.epoch(epoch, start)
             for index in range(start, self.steps_per_epoch):
                 tick = time.perf_counter()
+                failure: LidarsegError | None = None
                 try:
                     batch = next(batches)
                 except StopIteration:
                     break
-                except Exception:
-                    if self._stop.signum is not None:  # workers died with the Ctrl-C
+                except Exception as exc:
+                    if self._stop.signum is not None and not self.dist.enabled:  # workers died with the Ctrl-C
                         self._interrupted()
-                    raise
+                    if not (self.dist.enabled and isinstance(exc, LidarsegError)):
+                        raise
+                    batch, failure = None, exc  # reported to the other ranks at this step's consensus
                 lr = float(self.optimizer.param_groups[0]["lr"])  # the LR this step uses
-                loss = self.train_step(batch)
+                loss = self.train_step(batch, failure)
                 self.state.step += 1
                 self.state.last_loss = loss
                 step = self.state.step
@@ -447,7 +592,8 @@ class Trainer:
                 it_s = len(step_times) / sum(step_times)
                 bar(step, loss, lr, it_s)
                 if step % t.log_interval == 0 or step == self.total_steps:
-                    self._log({"type": "train", "step": step, "epoch": epoch, "loss": loss, "lr": lr, "it_s": it_s})
+                    record = {"type": "train", "step": step, "epoch": epoch, "loss": loss, "lr": lr, "it_s": it_s}
+                    self._log({**record, **self._semi_terms()})
                 self._emit("step")
                 end_of_epoch = index == self.steps_per_epoch - 1
                 if self._due_validation(step, end_of_epoch):
@@ -455,12 +601,15 @@ class Trainer:
                     validated_at = step
                 elif t.checkpoint_interval and step % t.checkpoint_interval == 0:
                     self.save(LAST)
-                if self._stop.signum is not None:
+                if self._agreed_stop if self.dist.enabled else self._stop.signum is not None:
                     self._interrupted()
                 if step >= self.total_steps:
                     break
         if validated_at != self.state.step and self.validate() is None:
             self.save(LAST)
+
+    def _semi_terms(self) -> dict[str, float]:
+        return dict(self.semi.last_terms) if self.semi is not None else {}
 
     def _interrupted(self) -> None:
         path = self.save(LAST)
