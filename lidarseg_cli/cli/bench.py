@@ -67,6 +67,11 @@ def bench_backend(
         return
     from lidarseg_cli.bench.models import benchmark_models, plot_models, render_models_table
     from lidarseg_cli.cli.output import stderr
+    from lidarseg_cli.plugins import PluginRegistry
+
+    registry = PluginRegistry()
+    for name in names:  # a backend asked for by name must be installed (--all reports unusable ones)
+        registry.record("backends", name)
 
     console = stderr()
     result = benchmark_models(

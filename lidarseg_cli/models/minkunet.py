@@ -349,7 +349,7 @@ class MinkUNet(nn.Module):
         """Logits ``[V, num_classes]`` of the voxels, each fed the features of its first point."""
         if backend is None:
             backend = self.backend if self.backend is not None else _default_backend()
-        feats = points[voxels.first, : self.config.in_channels].float()
+        feats = points[voxels.first, : self.config.in_channels].to(self.head.weight.dtype)  # the model's dtype
         x = backend.sparse_tensor(voxels.coords, feats)
         return self.head(self.backbone(x).feats)
 

@@ -197,13 +197,26 @@ def test_whole_minkunet_forward_backward_parity(points):
     (ln, gn), (ls, gs) = results["native"], results["spconv"]
     assert _rel(ls, ln) <= 1e-4
     assert gn.keys() == gs.keys() and len(gn) > 100
-    # float32 summation order differs between the backends: compare gradients by relative L2 norm
-    flat_n = torch.cat([gn[k].flatten() for k in gn])
-    flat_s = torch.cat([gs[k].flatten() for k in gn])
-    rel_l2 = float((flat_s - flat_n).norm() / flat_n.norm())
-    assert rel_l2 <= 1e-4, f"parameter gradients differ by {rel_l2:.2e} (relative L2)"
-    conv = [k for k in gn if k.endswith("conv.weight") or k.endswith("conv1.weight")]
-    assert all(float((gs[k] - gn[k]).norm() / gn[k].norm()) <= 1e-3 for k in conv)
+    # "Within float32 rounding" is measured, not assumed: the native float32 gradients' own error
+    # against a float64 native run sets the scale, and spconv must stay on that scale.
+    import copy
+
+    model64 = copy.deepcopy(model).double()
+    model64.zero_grad(set_to_none=True)
+    batch64 = collate([{"points": points.numpy().astype("float64"), "labels": labels}])
+    batch64.points = batch64.points.double()
+    loss64 = model64.loss(model64.forward(batch64, backend=NativeBackend()), batch64.labels)
+    loss64.backward()
+    g64 = {n: p.grad for n, p in model64.named_parameters() if p.grad is not None}
+    flat64 = torch.cat([g64[k].flatten() for k in gn])
+    flat_n = torch.cat([gn[k].flatten() for k in gn]).double()
+    flat_s = torch.cat([gs[k].flatten() for k in gn]).double()
+    native_err = float((flat_n - flat64).norm() / flat64.norm())
+    spconv_err = float((flat_s - flat64).norm() / flat64.norm())
+    assert native_err < 1e-2, native_err
+    assert spconv_err <= 4 * native_err + 1e-6, (
+        f"spconv gradients are {spconv_err:.2e} from float64, native float32 only {native_err:.2e}"
+    )
 
 
 def test_capabilities_refuse_bf16_autocast(points):

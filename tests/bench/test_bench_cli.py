@@ -61,7 +61,7 @@ def test_bench_backend_all_json_and_plot(tiny_scan: Path, tmp_path: Path) -> Non
 def test_bench_backend_table_and_ops_mode(tiny_scan: Path) -> None:
     proc = run_cli(
         "bench-backend", "--backend", "native", "--model", "minkunet-18-w16", "--scan", str(tiny_scan),
-        "--voxel-size", "0.4", "--repeats", "1", "--warmup", "0", timeout=300,
+        "--voxel-size", "0.4", "--repeats", "1", "--warmup", "0", timeout=300, env={"COLUMNS": "200"},
     )
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert "native" in proc.stdout and "train it/s" in proc.stdout

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from helpers import make_fake_distribution, run_cli
+from helpers import run_cli
 from nusc_helpers import REAL_TOKEN, devkit_unavailable, make_dataroot
 
 from lidarseg_cli.config.schema import DatasetConfig
@@ -181,11 +181,10 @@ def test_cache_keeps_tokens_and_items(mini, tmp_path: Path) -> None:
 
 
 def test_prepare_cli_and_registration(mini, tmp_path: Path) -> None:
-    site = tmp_path / "site"
-    make_fake_distribution(
-        site, "nusc-plugin", "0.1", {"lidarseg.datasets": {"nuscenes": "lidarseg_cli.datasets.nuscenes:dataset"}}
-    )
-    env = {"PYTHONPATH": str(site), "LIDARSEG_CACHE_DIR": str(tmp_path / "cache")}
+    from lidarseg_cli.plugins import PluginRegistry
+
+    assert PluginRegistry().record("datasets", "nuscenes").builtin  # registered by the root pyproject.toml
+    env = {"LIDARSEG_CACHE_DIR": str(tmp_path / "cache")}
     proc = run_cli(
         "prepare", "nuscenes", "--root", str(mini.root), "--version", "v1.0-mini", "--json", "-j", "1", env=env
     )

@@ -153,3 +153,13 @@ def test_presets_work_from_an_installed_wheel(tmp_path: Path) -> None:
     module_file, preset_dir, names_found = json.loads(run.stdout)
     assert module_file.startswith(str(site)) and preset_dir.startswith(str(site))
     assert set(MINKUNET_PRESETS) <= set(names_found)
+
+
+def test_every_shipped_preset_resolves_against_the_installed_plugins() -> None:
+    from lidarseg_cli.config.presets import list_presets
+
+    builtin = [p.name for p in list_presets() if p.source == "builtin"]
+    assert len(builtin) > 30
+    for name in builtin:
+        result = resolve(name)  # validates and checks every plugin name
+        assert result.config.description, f"preset {name} has no description"
