@@ -276,3 +276,25 @@ def test_forward_under_inference_mode() -> None:
     with torch.inference_mode():
         got = conv(backend.sparse_tensor(coords, feats.clone())).feats  # an inference tensor
     torch.testing.assert_close(got, expected)
+
+
+def test_workspace_made_under_inference_mode_is_reused_outside_it() -> None:
+    """eval (inference_mode) first, then no-grad/TTA or training in the same process."""
+    from lidarseg_cli.backends import nn as snn
+    from lidarseg_cli.backends.native import backend
+    from lidarseg_cli.backends.native.conv import WORKSPACE
+
+    WORKSPACE.clear()
+    gen = torch.Generator().manual_seed(1)
+    coords = torch.unique(torch.randint(0, 6, (80, 3), generator=gen), dim=0)
+    coords = torch.cat([torch.zeros(len(coords), 1, dtype=coords.dtype), coords], 1).int()
+    conv = snn.Conv3d(3, 4, 3)
+    feats = torch.randn(len(coords), 3, generator=gen)
+    with torch.inference_mode():
+        first = conv(backend.sparse_tensor(coords, feats.clone())).feats.clone()
+    with torch.no_grad():
+        again = conv(backend.sparse_tensor(coords, feats)).feats
+    torch.testing.assert_close(again, first)
+    out = conv(backend.sparse_tensor(coords, feats)).feats
+    out.sum().backward()
+    assert conv.weight.grad is not None

@@ -37,7 +37,10 @@ class Workspace:
         self._tags.pop(key, None)  # whoever asks for a slot overwrites it
         buf = self._buffers.get(key)
         if buf is None or buf.numel() < need:
-            buf = torch.empty(need + need // 4 + 1024, dtype=like.dtype, device=like.device)
+            # A normal tensor even under inference_mode: an inference tensor could not be written
+            # later outside it (evaluation, then training or TTA, in one process).
+            with torch.inference_mode(False):
+                buf = torch.empty(need + need // 4 + 1024, dtype=like.dtype, device=like.device)
             self._buffers[key] = buf
         return buf[:need].view(rows, cols)
 
