@@ -130,7 +130,9 @@ def parse_override(text: str) -> tuple[list[str], Any]:
     return key.split("."), value
 
 
-def _set_path(table: dict[str, Any], path: list[str], value: Any, text: str) -> None:
+def apply_override(table: dict[str, Any], text: str) -> list[str]:
+    """Apply one ``a.b=value`` override to a raw table in place; returns the dotted path."""
+    path, value = parse_override(text)
     node = table
     for part in path[:-1]:
         child = node.setdefault(part, {})
@@ -138,6 +140,7 @@ def _set_path(table: dict[str, Any], path: list[str], value: Any, text: str) -> 
             raise ConfigError(f"override {text!r}: {part!r} is not a section", hint="check the dotted key")
         node = child
     node[path[-1]] = value
+    return path
 
 
 def flatten(value: Any, prefix: str = "") -> dict[str, Any]:
@@ -217,8 +220,7 @@ def resolve(
     origin = f"preset {info.name} ({info.location})"
     sources = {key: f"preset:{info.name}" for key in flatten(table)}
     for text in overrides:
-        path, value = parse_override(text)
-        _set_path(table, path, value, text)
+        path = apply_override(table, text)
         sources[".".join(path)] = SOURCE_OVERRIDE
         for key in list(sources):  # an override replaces everything below it
             if key.startswith(".".join(path) + ".") and sources[key] != SOURCE_OVERRIDE:

@@ -11,7 +11,7 @@ import torch
 from torch import nn
 
 from lidarseg_cli.backends.base import WEIGHT_LAYOUT
-from lidarseg_cli.config.presets import parse_override, validate
+from lidarseg_cli.config.presets import apply_override, validate
 from lidarseg_cli.config.schema import RunConfig
 from lidarseg_cli.engine import checkpoint as ckpt
 from lidarseg_cli.engine.build import LabelSpace, build_model
@@ -37,14 +37,7 @@ def apply_overrides(table: dict[str, Any], overrides: list[str], origin: str) ->
     """``--set`` overrides applied to a stored config dump, then validated."""
     table = copy.deepcopy(table)
     for text in overrides:
-        path, value = parse_override(text)
-        node = table
-        for part in path[:-1]:
-            child = node.setdefault(part, {})
-            if not isinstance(child, dict):
-                raise ConfigError(f"override {text!r}: {part!r} is not a section", hint="check the dotted key")
-            node = child
-        node[path[-1]] = value
+        apply_override(table, text)
     return validate(table, origin)
 
 
