@@ -31,9 +31,8 @@ def main() -> None:
     parts = build_parts(config, load_backend(config.backend.name, torch.device("cpu"), amp=True), with_val=False)
     model = parts.model.train()
     opt = torch.optim.AdamW(model.parameters(), lr=config.train.lr)
-    batches = iter(
-        make_loader(parts.train_set, batch_size=config.train.batch_size, shuffle=True, seed=0, num_workers=0)
-    )
+    loader = make_loader(parts.train_set, batch_size=config.train.batch_size, shuffle=True, seed=0, num_workers=0)
+    batches = (batch for _ in iter(int, 1) for batch in loader)  # cycle: small splits have few scans
     for amp in (False, True):
         for _ in range(args.steps):
             batch = next(batches)
