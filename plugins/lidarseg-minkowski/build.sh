@@ -37,7 +37,8 @@ SRC="$WORK/MinkowskiEngine-${ME_VERSION}"
 # torch >= 2.1 headers need C++17; MinkowskiEngine 0.5.4 asks for C++14.
 sed -i 's/-std=c++14/-std=c++17/g' "$SRC/setup.py"
 # Python >= 3.10 removed the collections aliases that MinkowskiEngine 0.5.4 imports at build time too.
-sed -i 's/from collections import Sequence/from collections.abc import Sequence/' "$SRC"/MinkowskiEngine/*.py
+sed -i -e 's/^from collections import Sequence, namedtuple$/from collections import namedtuple\nfrom collections.abc import Sequence/' \
+       -e 's/^from collections import Sequence$/from collections.abc import Sequence/' "$SRC"/MinkowskiEngine/*.py
 
 cd "$SRC"
 MAX_JOBS="$JOBS" python setup.py -q bdist_wheel --cpu_only --blas=openblas
