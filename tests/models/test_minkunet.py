@@ -59,8 +59,9 @@ def _model(variant: str) -> MinkUNet:
 
 
 def _native() -> Any:
-    module = pytest.importorskip("lidarseg_cli.backends.native", reason="the native sparse backend is not built yet")
-    return module.backend
+    from lidarseg_cli.backends.native import backend
+
+    return backend
 
 
 def _scan(index: int = 0) -> tuple[np.ndarray, np.ndarray]:
