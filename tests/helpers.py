@@ -1,11 +1,17 @@
-"""Shared test helpers: paths to the shared real data and a subprocess runner for the CLI."""
+"""Shared test helpers: paths to the shared real data, a subprocess runner for the CLI, fake plugin
+distributions, and the parity checks of sparse-backend adapters against the native backend."""
 
 from __future__ import annotations
 
+import copy
+import math
 import os
 import subprocess
 import sys
 from pathlib import Path
+from typing import Any
+
+import torch
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 SHARED_DATA = (REPO_ROOT / ".." / "shared" / "data").resolve()
@@ -49,3 +55,133 @@ def make_fake_distribution(site: Path, name: str, version: str, entry_points: di
         lines.append("")
     (info / "entry_points.txt").write_text("\n".join(lines))
     return info
+
+
+# --------------------------------------------------------------------------------------------------
+# Parity of a sparse backend (an adapter plugin) with the native reference, used by tests/adapters.
+
+
+def conv_spec(k, s=(1, 1, 1), p=(0, 0, 0), transposed=False) -> dict[str, Any]:
+    """Keyword arguments of one ``conv3d`` call."""
+    return {"kernel_size": k, "stride": s, "padding": p, "transposed": transposed}
+
+
+OP_CASES: dict[str, list[dict[str, Any]]] = {
+    "subm_k3": [conv_spec((3, 3, 3))],
+    "subm_anisotropic_133": [conv_spec((1, 3, 3))],
+    "subm_anisotropic_313": [conv_spec((3, 1, 3))],
+    "subm_1x1": [conv_spec((1, 1, 1))],
+    "down_k2s2": [conv_spec((2, 2, 2), (2, 2, 2))],
+    "down_k2s2_then_inverse": [conv_spec((2, 2, 2), (2, 2, 2)), conv_spec((2, 2, 2), (2, 2, 2), transposed=True)],
+    "down_k3s2p1": [conv_spec((3, 3, 3), (2, 2, 2), (1, 1, 1))],
+    "down_k3s2p1_then_inverse": [
+        conv_spec((3, 3, 3), (2, 2, 2), (1, 1, 1)),
+        conv_spec((3, 3, 3), (2, 2, 2), (1, 1, 1), transposed=True),
+    ],
+    "down_anisotropic_k3_s221_p1": [conv_spec((3, 3, 3), (2, 2, 1), (1, 1, 1))],
+}
+"""Conv chains checked op by op: submanifold, strided, strided followed by its transposed conv."""
+
+
+def rel_err(a: torch.Tensor, b: torch.Tensor) -> float:
+    """Max abs error of ``a`` against the reference ``b``, relative to ``b``'s max abs value."""
+    return float((a - b).abs().max() / b.abs().max().clamp_min(1e-12))
+
+
+def run_ops(be, coords, feats, weights, ops):
+    """Apply ``ops`` (conv kwargs), return coords/feats sorted by key and grads for a fixed upstream."""
+    from lidarseg_cli.backends.points import pack_keys
+
+    f = feats.clone().requires_grad_()
+    w = [t.clone().requires_grad_() for t in weights]
+    x = be.sparse_tensor(coords, f)
+    for spec, wt in zip(ops, w, strict=True):
+        x = be.conv3d(x, wt, None, **spec)
+    order = torch.argsort(pack_keys(x.coords))
+    g = torch.randn(x.feats.shape, generator=torch.Generator().manual_seed(0), dtype=x.feats.dtype)
+    upstream = torch.empty_like(g)
+    upstream[order] = g  # the same upstream gradient per output coordinate on both backends
+    (x.feats * upstream).sum().backward()
+    return x.coords[order], x.feats[order].detach(), f.grad, [t.grad for t in w]
+
+
+def assert_op_parity(backend, points: torch.Tensor, ops, *, voxel_size: float = 0.2, tol: float = 1e-5):
+    """``ops`` on ``backend`` and on native from the same real scan, weights and upstream gradient.
+
+    Asserts identical output coordinates and forward, input-feature and weight gradients within
+    relative ``tol`` (max abs error over max abs value); returns the measured errors.
+    """
+    from lidarseg_cli.backends.native import NativeBackend
+    from lidarseg_cli.backends.points import voxelize
+
+    coords = voxelize(points, voxel_size).coords
+    g = torch.Generator().manual_seed(1)
+    channels = [16, 24, 8]
+    feats = torch.randn(coords.shape[0], channels[0], generator=g)
+    weights = [
+        torch.randn(math.prod(spec["kernel_size"]), channels[i], channels[i + 1], generator=g) * 0.2
+        for i, spec in enumerate(ops)
+    ]
+    threads = torch.get_num_threads()
+    nc, nf, ndx, ndw = run_ops(NativeBackend(), coords, feats, weights, ops)
+    bc, bf, bdx, bdw = run_ops(backend, coords, feats, weights, ops)
+    assert torch.get_num_threads() == threads, "the backend must leave torch's thread count as it was"
+    assert nc.shape == bc.shape and torch.equal(nc, bc), "output coordinates differ"
+    errors = {"forward": rel_err(bf, nf), "grad_input": rel_err(bdx, ndx)}
+    errors.update({f"grad_weight{i}": rel_err(a, b) for i, (a, b) in enumerate(zip(bdw, ndw, strict=True))})
+    assert all(e <= tol for e in errors.values()), errors
+    return errors
+
+
+def assert_minkunet_parity(points: torch.Tensor, backend) -> dict[str, float]:
+    """A whole MinkUNet-34-W32 (0.4 m voxels) forward + loss + backward on ``backend`` and on native.
+
+    The same weights, batch and labels on both. Logits must agree within relative 1e-4. For the
+    gradients "within float32 rounding" is measured, not assumed: native's float32 parameter and
+    input-point gradients' own relative L2 error against a float64 native run sets the scale, and
+    ``backend`` must stay on that scale (at most 4 times native's). Returns the measured errors.
+    """
+    from lidarseg_cli.backends.native import NativeBackend
+    from lidarseg_cli.data.batch import collate
+    from lidarseg_cli.models import create_model
+
+    torch.manual_seed(0)
+    labels = torch.randint(0, 19, (points.shape[0],)).numpy()
+    model = create_model("minkunet", "34-w32", num_classes=19, voxel_size=0.4)
+
+    def run(model, be, dtype):
+        batch = collate([{"points": points.numpy().astype(dtype), "labels": labels}])
+        batch.points = batch.points.to(getattr(torch, dtype)).requires_grad_()
+        model.zero_grad(set_to_none=True)
+        logits = model.forward(batch, backend=be)
+        model.loss(logits, batch.labels).backward()
+        grads = {n: p.grad.clone() for n, p in model.named_parameters() if p.grad is not None}
+        return logits.detach(), grads, batch.points.grad
+
+    ln, gn, pn = run(model, NativeBackend(), "float32")
+    lb, gb, pb = run(model, backend, "float32")
+    assert gn.keys() == gb.keys() and len(gn) > 100
+    _, g64, p64 = run(copy.deepcopy(model).double(), NativeBackend(), "float64")
+
+    def flat(grads):
+        return torch.cat([grads[k].flatten() for k in gn]).double()
+
+    def l2(a, b):
+        return float((a.double() - b).norm() / b.norm())
+
+    errors = {
+        "logits": rel_err(lb, ln),
+        "logits_abs": float((lb - ln).abs().max()),
+        "grad_params_native_vs_f64": l2(flat(gn), flat(g64)),
+        "grad_params_vs_f64": l2(flat(gb), flat(g64)),
+        "grad_points_native_vs_f64": l2(pn, p64),
+        "grad_points_vs_f64": l2(pb, p64),
+    }
+    assert errors["logits"] <= 1e-4, errors
+    for what in ("params", "points"):
+        native_err, backend_err = errors[f"grad_{what}_native_vs_f64"], errors[f"grad_{what}_vs_f64"]
+        assert native_err < 1e-2, errors
+        assert backend_err <= 4 * native_err + 1e-6, (
+            f"{backend.name} {what} gradients are {backend_err:.2e} from float64, native float32 only {native_err:.2e}"
+        )
+    return errors

@@ -7,23 +7,38 @@ Differences from lidarseg's semantics and how they are handled:
 * strided conv: ME only produces outputs at strided *input* coordinates (``floor(c / s) * s``), while
   lidarseg's outputs are every ``o`` with ``c = o*s - p + d`` for some active ``c`` (a superset for
   ``k3 s2 p1``). The adapter computes lidarseg's output coordinates (the same arithmetic as the
-  native backend) and asks ME for results exactly there (``forward(input, coordinates=...)``). ME's
-  kernel region is ``-(k//2)..k//2`` for odd and ``0..k-1`` for even kernels, so only
+  native backend), inserts them into ME's coordinate manager in lidarseg's row order and runs ME's
+  convolution with that output key (what ``MinkowskiConvolution.forward(x, coordinates=key)`` does).
+  ME's kernel region is ``-(k//2)..k//2`` for odd and ``0..k-1`` for even kernels, so only
   ``padding == k // 2`` (odd) and ``padding == 0`` (even) are expressible: anything else raises
   :class:`BackendError`.
-* threads: creating an ME sparse tensor resets the process's OpenMP thread count; every ME call is
-  wrapped to restore ``torch.get_num_threads()``.
-* import: ME 0.5.4 imports ``collections.Sequence`` (removed in Python 3.10); the aliases are
-  restored from ``collections.abc`` before the import.
+* transposed conv: ME's ``MinkowskiConvolutionTransposeFunction`` from the coarse key to the key of
+  the finer level's coordinates (from the shared cache), i.e. the adjoint of the strided conv. As in
+  the native backend, a transposed conv whose kernel/stride/padding does not reproduce this level
+  from the finer one is refused (ME itself would silently compute it).
+* 1×1 submanifold: ME's own modules compute it as ``F @ W`` with a 2-D kernel (``use_mm``); the
+  adapter does the same with ``W[0]`` (on that path a ``[1, C_in, C_out]`` kernel fails with
+  ``mat2 must be a matrix``).
+* no ME modules: the adapter calls ME's autograd functions (``MinkowskiConvolution[Transpose]Function``)
+  with a :class:`KernelGenerator`, because constructing an ME module allocates and randomly
+  initialises a kernel, which draws from torch's global RNG on every call.
+* threads: ME's ``CoordinateManager`` calls ``omp_set_num_threads(OMP_NUM_THREADS or cpu_count)``
+  when it is constructed (so every ``ME.SparseTensor`` built from coordinates resets the process's
+  thread count). The adapter builds its manager with ``num_threads=0``, which skips that call, and
+  still restores ``torch.get_num_threads()`` around every ME call. Importing ME sets
+  ``OMP_NUM_THREADS=16`` in the environment on machines with more than 16 CPUs; the import undoes it.
+* import: ME 0.5.4 imports ``collections.Sequence`` (removed in Python 3.10); ``build.sh`` rewrites
+  those imports in ME's sources (``--patch-only`` re-applies it to an installed ME). The adapter does
+  a plain import and never patches the standard library: an unpatched ME reports itself unavailable.
 * dtypes: float32 only (no float16/bfloat16 kernels): autocast is refused.
 """
 
 from __future__ import annotations
 
-import collections
-import collections.abc
 import contextlib
 import math
+import os
+import warnings
 from collections.abc import Iterator
 from typing import Any
 
@@ -63,14 +78,16 @@ def from_me_weight(weight: torch.Tensor, kernel: Triple) -> torch.Tensor:
 
 
 def _import_me() -> Any:
-    for name in ("Sequence", "Mapping", "MutableMapping", "Iterable", "Callable"):
-        if not hasattr(collections, name):
-            setattr(collections, name, getattr(collections.abc, name))
     threads = torch.get_num_threads()
+    env = os.environ.get("OMP_NUM_THREADS")
     try:
-        import MinkowskiEngine as ME
+        with warnings.catch_warnings():  # capabilities() reports the devices; no import-time warning
+            warnings.filterwarnings("ignore", message="The MinkowskiEngine was compiled with CPU_ONLY")
+            import MinkowskiEngine as ME
     finally:
         torch.set_num_threads(threads)
+        if env is None:
+            os.environ.pop("OMP_NUM_THREADS", None)  # ME sets it to 16 on machines with > 16 CPUs
     return ME
 
 
@@ -101,6 +118,8 @@ class MinkowskiBackend(PointOpsMixin):
                 self._me = _import_me()
             except Exception as exc:
                 self._error = f"MinkowskiEngine is not importable: {type(exc).__name__}: {exc}"
+                if "from 'collections'" in str(exc):
+                    self._error += " (unpatched for Python >= 3.10: run build.sh --patch-only)"
         if self._me is None:
             raise BackendError(self._error or "MinkowskiEngine is not importable", hint=BUILD_HINT)
         return self._me
@@ -141,8 +160,8 @@ class MinkowskiBackend(PointOpsMixin):
         me = self.library()
         mgr = x.cache.kernel_maps.get("me-manager")
         if mgr is None:
-            with keep_threads():
-                mgr = me.CoordinateManager(D=3, coordinate_map_type=me.CoordinateMapType.CPU)
+            with keep_threads():  # num_threads=0: ME's constructor leaves OpenMP alone
+                mgr = me.CoordinateManager(D=3, num_threads=0, coordinate_map_type=me.CoordinateMapType.CPU)
             x.cache.kernel_maps["me-manager"] = mgr
         return mgr
 
@@ -173,59 +192,98 @@ class MinkowskiBackend(PointOpsMixin):
         padding: Triple,
         transposed: bool,
     ) -> SparseTensor:
-        from lidarseg_cli.backends.native.kernel_map import build_strided
-
         me = self.library()
         kernel, stride, padding = _triple(kernel_size), _triple(stride), _triple(padding)
         if torch.is_autocast_enabled(x.feats.device.type):
-            raise BackendError("MinkowskiEngine has no float16/bfloat16 kernels: autocast is not supported",
-                               hint="run float32 (no --amp)")
+            raise BackendError(
+                "MinkowskiEngine has no float16/bfloat16 kernels: autocast is not supported",
+                hint="run float32 (no --amp)",
+            )
         self._check(x.feats)
-        if weight.shape[0] != math.prod(kernel) or weight.shape[1] != x.feats.shape[1]:
-            raise BackendError(f"conv3d weight {tuple(weight.shape)} does not match kernel {kernel}")
-        expressible = all((p == k // 2) if k % 2 else (p == 0) for k, p in zip(kernel, padding, strict=True))
-        if stride != (1, 1, 1) and not expressible:
+        if weight.ndim != 3 or weight.shape[0] != math.prod(kernel) or weight.shape[1] != x.feats.shape[1]:
+            raise BackendError(
+                f"conv3d weight {tuple(weight.shape)} does not match kernel {kernel}",
+                hint="weights use the canonical layout [K, C_in, C_out] (lidarseg.kio/1)",
+            )
+        if weight.dtype != x.feats.dtype or weight.device != x.feats.device:
+            raise BackendError(
+                f"conv3d weight is {weight.dtype} on {weight.device}, features {x.feats.dtype} on {x.feats.device}",
+                hint="use float32 weights on the same device",
+            )
+        out_coords, out_stride = self._output(x, kernel, stride, padding, transposed)
+        if stride == (1, 1, 1) and kernel == (1, 1, 1):
+            feats = x.feats.mm(weight[0])  # ME's own 1×1 path (MinkowskiConvolution.use_mm)
+        else:
+            from MinkowskiEngineBackend._C import ConvolutionMode
+
+            in_key = self._key(x, x.coords, x.stride)
+            out_key = in_key if stride == (1, 1, 1) else self._key(x, out_coords, out_stride)
+            fn = me.MinkowskiConvolutionTransposeFunction if transposed else me.MinkowskiConvolutionFunction
+            generator = me.KernelGenerator(kernel_size=list(kernel), stride=list(stride), dilation=1, dimension=3)
+            with keep_threads():
+                feats = fn.apply(
+                    x.feats,
+                    to_me_weight(weight, kernel),
+                    generator,
+                    ConvolutionMode.DEFAULT,
+                    in_key,
+                    out_key,
+                    self._manager(x),
+                )
+        if bias is not None:
+            feats = feats + bias
+        return SparseTensor(out_coords, feats, out_stride, self, x.cache)
+
+    def _output(
+        self, x: SparseTensor, kernel: Triple, stride: Triple, padding: Triple, transposed: bool
+    ) -> tuple[torch.Tensor, Triple]:
+        """lidarseg's output coordinates and stride (the native backend's rules), or BackendError."""
+        from lidarseg_cli.backends.native.kernel_map import build_strided
+
+        if stride == (1, 1, 1):
+            if transposed or any(k % 2 == 0 for k in kernel):
+                raise BackendError(f"stride-1 convolution needs an odd kernel and no transpose, got {kernel}")
+            return x.coords, x.stride
+        if any(s < 1 for s in stride) or any(k < 1 for k in kernel) or any(p < 0 for p in padding):
+            raise BackendError(f"invalid convolution kernel {kernel}, stride {stride}, padding {padding}")
+        if not all((p == k // 2) if k % 2 else (p == 0) for k, p in zip(kernel, padding, strict=True)):
             raise BackendError(
                 f"MinkowskiEngine cannot express kernel {kernel} with padding {padding}",
                 hint="ME's kernel region is -(k//2)..k//2 (odd k) or 0..k-1 (even k): use padding k//2 or 0",
             )
-        if stride == (1, 1, 1):
-            if transposed or any(k % 2 == 0 for k in kernel):
-                raise BackendError(f"stride-1 convolution needs an odd kernel and no transpose, got {kernel}")
-            out_coords, out_stride = x.coords, x.stride
-        elif not transposed:
-            km_key = ("me-down", id(x.coords), kernel, stride, padding)
-            hit = x.cache.kernel_maps.get(km_key)
+        cache = x.cache.kernel_maps
+        if not transposed:
+            key = ("me-down", id(x.coords), kernel, stride, padding)
+            hit = cache.get(key)
             if hit is None or hit[0] is not x.coords:
-                out = build_strided(x.coords, kernel, stride, padding).out_coords
-                x.cache.kernel_maps[km_key] = (x.coords, out)
-            else:
-                out = hit[1]
-            out_coords = out
-            out_stride = tuple(a * b for a, b in zip(x.stride, stride, strict=True))  # type: ignore[assignment]
-            x.cache.coords.setdefault(out_stride, out_coords)
-        else:
-            out_stride = tuple(a // b for a, b in zip(x.stride, stride, strict=True))  # type: ignore[assignment]
-            fine = x.cache.coords.get(out_stride)
+                hit = (x.coords, build_strided(x.coords, kernel, stride, padding).out_coords)
+                cache[key] = hit
+                cache[("me-up", id(hit[1]), kernel, stride, padding)] = hit[::-1]
+            coarse_stride: Triple = tuple(a * b for a, b in zip(x.stride, stride, strict=True))  # type: ignore[assignment]
+            x.cache.coords.setdefault(coarse_stride, hit[1])
+            return hit[1], coarse_stride
+        if any(a % b for a, b in zip(x.stride, stride, strict=True)):
+            raise BackendError(f"transposed conv with stride {stride} cannot undo tensor stride {x.stride}")
+        fine_stride: Triple = tuple(a // b for a, b in zip(x.stride, stride, strict=True))  # type: ignore[assignment]
+        key = ("me-up", id(x.coords), kernel, stride, padding)
+        hit = cache.get(key)
+        if hit is None or hit[0] is not x.coords:
+            fine = x.cache.coords.get(fine_stride)
             if fine is None:
-                raise BackendError(f"transposed conv to stride {out_stride} has no finer coordinates in the cache")
-            out_coords = fine
-        in_key = self._key(x, x.coords, x.stride)
-        out_key = self._key(x, out_coords, out_stride)
-        mgr = self._manager(x)
-        cls = me.MinkowskiConvolutionTranspose if transposed else me.MinkowskiConvolution
-        module = cls(weight.shape[1], weight.shape[2], kernel_size=list(kernel), stride=list(stride), bias=False,
-                     dimension=3)
-        with keep_threads():
-            inp = me.SparseTensor(x.feats, coordinate_map_key=in_key, coordinate_manager=mgr)
-            out_key_arg = out_key if stride != (1, 1, 1) else None
-            y = torch.func.functional_call(
-                module, {"kernel": to_me_weight(weight, kernel)}, (inp,), {"coordinates": out_key_arg}
-            )
-        feats = y.F
-        if bias is not None:
-            feats = feats + bias
-        return SparseTensor(out_coords, feats, out_stride, self, x.cache)  # type: ignore[arg-type]
+                raise BackendError(
+                    f"transposed conv to stride {fine_stride} has no finer coordinates in the cache",
+                    hint="a transposed conv must follow the strided conv (same kernel/stride/padding) of that level",
+                )
+            coarse = build_strided(fine, kernel, stride, padding).out_coords
+            if coarse.shape != x.coords.shape or not torch.equal(coarse, x.coords):
+                raise BackendError(
+                    f"transposed conv (kernel {kernel}, stride {stride}, padding {padding}) does not match "
+                    f"the strided conv that produced this level",
+                    hint="use the same kernel, stride and padding as the encoder's downsampling conv",
+                )
+            hit = (x.coords, fine)
+            cache[key] = hit
+        return hit[1], fine_stride
 
 
 backend = MinkowskiBackend()
