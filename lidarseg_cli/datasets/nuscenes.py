@@ -286,8 +286,11 @@ def _scene_name(name: str) -> str:
     return f"scene-{int(name):04d}" if name.isdigit() else name
 
 
-def list_scans(cfg: Any, split: str) -> list[ScanRef]:
-    """The key-frame LIDAR_TOP scans of a split's scenes present in ``cfg.version``, in scene and time order."""
+def list_scans(cfg: Any, split: str, *, labels: bool = True) -> list[ScanRef]:
+    """The key-frame LIDAR_TOP scans of a split's scenes present in ``cfg.version``, in scene and time order.
+
+    ``labels=False`` (inference, e.g. a submission) lists the points only: no label files, none required.
+    """
     if getattr(cfg, "labels", "labels") != "labels":
         raise DataError("nuScenes has no scribble labels", hint="set dataset.labels = 'labels' for nuscenes")
     root = resolve_root(cfg)
@@ -301,8 +304,8 @@ def list_scans(cfg: Any, split: str) -> list[ScanRef]:
             hint=f"the official splits of {version} are {', '.join(VERSION_SPLITS[version])}; pass --version "
             "for another release or set dataset.splits to scenes you have",
         )
-    labelled = index.labelled and split not in INFO.unlabelled_splits
-    if split not in INFO.unlabelled_splits and version != "v1.0-test" and not index.labelled:
+    labelled = labels and index.labelled and split not in INFO.unlabelled_splits
+    if labels and split not in INFO.unlabelled_splits and version != "v1.0-test" and not index.labelled:
         raise DataError(
             f"{root / version / 'lidarseg.json'} is missing: split {split!r} has no lidarseg labels",
             hint="extract the nuScenes-lidarseg expansion (lidarseg.json, category.json, lidarseg/) into the root",
@@ -317,6 +320,23 @@ def list_scans(cfg: Any, split: str) -> list[ScanRef]:
             f"split {split!r} of {root / version} has no key-frame {LIDAR_CHANNEL} scans", hint="check the tables"
         )
     return refs
+
+
+def point_count(path: Path) -> int:
+    """Points in a ``.pcd.bin`` from its size (float32 x 5); one-line DataError when missing or not a multiple."""
+    try:
+        size = path.stat().st_size
+    except FileNotFoundError:
+        raise DataError(
+            f"scan file {path} does not exist",
+            hint="extract the samples archives of this version into the root (or choose scenes you have)",
+        ) from None
+    if size == 0 or size % (4 * POINT_DIMS):
+        raise DataError(
+            f"scan file {path} has {size} bytes, not a non-zero multiple of 20 (float32 x, y, z, intensity, ring)",
+            hint="the file is truncated or not a nuScenes .pcd.bin; re-download it",
+        )
+    return size // (4 * POINT_DIMS)
 
 
 def read_nuscenes_scan(ref: ScanRef) -> Scan:

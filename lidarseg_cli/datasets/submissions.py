@@ -73,6 +73,73 @@ def _atomic_write(path: Path, data: bytes) -> None:
     os.replace(tmp, path)
 
 
+class NuScenesSubmissionWriter:
+    """Write a submission scan by scan (constant memory); ``submission.json`` last, by :meth:`finish`.
+
+    ``expected`` (token -> point count) rejects unknown tokens and wrong lengths as they come and
+    missing scans at :meth:`finish`, so a folder with a ``submission.json`` is always complete.
+    """
+
+    def __init__(
+        self,
+        out_dir: str | os.PathLike[str],
+        eval_set: str,
+        meta: SubmissionMeta | Mapping[str, bool] | None = None,
+        *,
+        expected: Mapping[str, int] | None = None,
+    ) -> None:
+        if eval_set not in EVAL_SETS:
+            raise UsageError(f"unknown nuScenes eval set {eval_set!r}", hint=f"use one of: {', '.join(EVAL_SETS)}")
+        self.out = Path(out_dir)
+        self.eval_set = eval_set
+        self.meta = _meta_dict(meta)
+        self.expected = None if expected is None else dict(expected)
+        self.written: set[str] = set()
+
+    @property
+    def bins(self) -> Path:
+        """The folder of the per-scan files, ``OUT/lidarseg/<eval_set>``."""
+        return self.out / "lidarseg" / self.eval_set
+
+    def check(self, token: str, pred: np.ndarray) -> None:
+        """DataError when ``token`` is not in the eval set or ``pred`` has the wrong length."""
+        if self.expected is None:
+            return
+        if token not in self.expected:
+            raise DataError(
+                f"scan {token} is not in the {self.eval_set} eval set",
+                hint="predict only the key-frame LIDAR_TOP scans of the eval set",
+            )
+        if len(pred) != self.expected[token]:
+            raise DataError(
+                f"prediction of {token} has {len(pred)} labels but the scan has {self.expected[token]} points",
+                hint="predict every point of the scan, in file order",
+            )
+
+    def add(self, token: str, pred: np.ndarray) -> Path:
+        """Check and write one scan's train ids (0..15) atomically; returns the file."""
+        self.check(token, pred)
+        ids = to_submission_ids(pred, token)
+        path = self.bins / f"{token}_lidarseg.bin"
+        _atomic_write(path, ids.tobytes())
+        self.written.add(token)
+        return path
+
+    def finish(self) -> Path:
+        """Check completeness and write ``OUT/<eval_set>/submission.json``; returns ``OUT``."""
+        if self.expected is not None:
+            missing = [t for t in self.expected if t not in self.written]
+            if missing:
+                raise DataError(
+                    f"{len(missing)} of {len(self.expected)} scans of {self.eval_set} have no prediction "
+                    f"(e.g. {missing[0]})",
+                    hint="predict every key-frame LIDAR_TOP scan of the eval set",
+                )
+        self.bins.mkdir(parents=True, exist_ok=True)
+        _atomic_write(self.out / self.eval_set / "submission.json", json.dumps({"meta": self.meta}, indent=2).encode())
+        return self.out
+
+
 def write_nuscenes_submission(
     out_dir: str | os.PathLike[str],
     eval_set: str,
@@ -86,11 +153,11 @@ def write_nuscenes_submission(
     ``predictions`` maps LIDAR_TOP sample_data tokens to per-point train ids (0..15, in the order of
     the points in the ``.pcd.bin``). ``expected`` (token -> point count, e.g. from the split's scans)
     makes the writer check that every scan of the eval set is present with the right length, which
-    the devkit's ``validate_submission`` demands. Files are written atomically; existing ones replaced.
+    the devkit's ``validate_submission`` demands. Everything is checked before anything is written;
+    files are written atomically, existing ones replaced. :class:`NuScenesSubmissionWriter` writes
+    scan by scan instead.
     """
-    if eval_set not in EVAL_SETS:
-        raise UsageError(f"unknown nuScenes eval set {eval_set!r}", hint=f"use one of: {', '.join(EVAL_SETS)}")
-    meta_values = _meta_dict(meta)
+    writer = NuScenesSubmissionWriter(out_dir, eval_set, meta, expected=expected)
     if expected is not None:
         missing = [t for t in expected if t not in predictions]
         if missing:
@@ -98,19 +165,12 @@ def write_nuscenes_submission(
                 f"{len(missing)} of {len(expected)} scans of {eval_set} have no prediction (e.g. {missing[0]})",
                 hint="predict every key-frame LIDAR_TOP scan of the eval set",
             )
-        for token, n in expected.items():
-            if len(predictions[token]) != n:
-                raise DataError(
-                    f"prediction of {token} has {len(predictions[token])} labels but the scan has {n} points",
-                    hint="predict every point of the scan, in file order",
-                )
-    out = Path(out_dir)
-    bins = out / "lidarseg" / eval_set
-    bins.mkdir(parents=True, exist_ok=True)
     for token, pred in predictions.items():
-        _atomic_write(bins / f"{token}_lidarseg.bin", to_submission_ids(pred, token).tobytes())
-    _atomic_write(out / eval_set / "submission.json", json.dumps({"meta": meta_values}, indent=2).encode())
-    return out
+        writer.check(token, pred)
+        to_submission_ids(pred, token)
+    for token, pred in predictions.items():
+        writer.add(token, pred)
+    return writer.finish()
 
 
 def read_nuscenes_submission(

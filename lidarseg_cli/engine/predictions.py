@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import io
 import os
 import zipfile
 from dataclasses import dataclass
@@ -10,20 +11,38 @@ from pathlib import Path
 import numpy as np
 
 from lidarseg_cli.errors import DataError, UsageError
+from lidarseg_cli.io.pointclouds import FORMATS as POINTCLOUD_FORMATS
+from lidarseg_cli.io.pointclouds import labels_path
+
+KITTI = "kitti"
+"""``ScanInput.format`` of a SemanticKITTI ``.bin`` (float32 x 4), read by the data set reader."""
 
 
 @dataclass(frozen=True)
 class ScanInput:
-    """One scan to predict: its file, and its sequence and frame when it sits in a sequence folder."""
+    """One scan to predict: its file, and its sequence and frame when it sits in a sequence folder.
+
+    ``format`` is :data:`KITTI` for ``.bin`` scans, else the :func:`~lidarseg_cli.io.read_pointcloud`
+    format (``pcd``, ``ply``, ``npy``, ``npz``, ``las``, ``bin`` for nuScenes ``*.pcd.bin``).
+    ``dataset_root`` is the data set never written into (for a loose ``.bin``, its folder); for a
+    custom point cloud, the data set it lies in (:func:`dataset_root_of`) or None (a user folder, where
+    its labels may go next to it).
+    """
 
     path: Path
     sequence: str | None
     frame: str
-    dataset_root: Path
+    dataset_root: Path | None
+    format: str = KITTI
 
     @property
     def scan_id(self) -> str:
         return f"{self.sequence}/{self.frame}" if self.sequence is not None else self.frame
+
+    @property
+    def custom(self) -> bool:
+        """A user point cloud read with ``read_pointcloud`` (not a SemanticKITTI ``.bin``)."""
+        return self.format != KITTI
 
 
 def _sequence_of(bin_path: Path) -> tuple[str, Path] | None:
@@ -35,18 +54,43 @@ def _sequence_of(bin_path: Path) -> tuple[str, Path] | None:
     return None
 
 
+def dataset_root_of(path: Path) -> Path | None:
+    """The data set a custom file lies in: a SemanticKITTI root (``ROOT/sequences/SS/velodyne/``) or a
+    nuScenes dataroot (a folder with ``samples/`` and a ``v1.0-*/`` table folder); None for user folders."""
+    p = path.expanduser().resolve()
+    seq = _sequence_of(p)
+    if seq is not None:
+        return seq[1]
+    for folder in p.parents:
+        if (folder / "samples").is_dir() and any(q.is_dir() for q in folder.glob("v1.0-*")):
+            return folder
+    return None
+
+
+def _file_input(item: Path) -> ScanInput:
+    name = item.name.lower()
+    if name.endswith(".pcd.bin"):  # nuScenes float32 x 5, read (and its intensity scaled) by read_pointcloud
+        return ScanInput(item, None, item.name[: -len(".pcd.bin")], dataset_root_of(item), "bin")
+    if item.suffix.lower() == ".bin":
+        seq = _sequence_of(item.resolve())
+        if seq is not None:
+            return ScanInput(item, seq[0], item.stem, seq[1])
+        return ScanInput(item, None, item.stem, item.resolve().parent)
+    fmt = POINTCLOUD_FORMATS.get(item.suffix.lower())
+    if fmt is None:
+        raise UsageError(
+            f"input {item} is not a supported scan or point-cloud file (suffix {item.suffix or 'none'})",
+            hint=f"pass {', '.join(sorted(POINTCLOUD_FORMATS))} files or SemanticKITTI sequences/SS folders",
+        )
+    return ScanInput(item, None, item.stem, dataset_root_of(item), fmt)
+
+
 def expand_inputs(inputs: list[Path]) -> list[ScanInput]:
-    """``.bin`` files, ``sequences/SS`` folders and data set roots (containing ``sequences/``) → scans."""
+    """Scan and point-cloud files, ``sequences/SS`` folders and data set roots (with ``sequences/``) → scans."""
     scans: list[ScanInput] = []
     for item in inputs:
         if item.is_file():
-            if item.suffix != ".bin":
-                raise UsageError(f"input {item} is not a .bin scan", hint="pass .bin files or sequences/SS folders")
-            seq = _sequence_of(item.resolve())
-            if seq is not None:
-                scans.append(ScanInput(item, seq[0], item.stem, seq[1]))
-            else:
-                scans.append(ScanInput(item, None, item.stem, item.resolve().parent))
+            scans.append(_file_input(item))
         elif item.is_dir():
             if (item / "velodyne").is_dir():
                 seq_dirs = [item]
@@ -55,7 +99,7 @@ def expand_inputs(inputs: list[Path]) -> list[ScanInput]:
             else:
                 raise UsageError(
                     f"input folder {item} is neither a sequence (with velodyne/) nor a data set root (with sequences/)",
-                    hint="pass e.g. ROOT/sequences/08",
+                    hint="pass e.g. ROOT/sequences/08, or the point-cloud files themselves (e.g. DIR/*.pcd)",
                 )
             for seq_dir in seq_dirs:
                 files = sorted((seq_dir / "velodyne").glob("*.bin"))
@@ -66,28 +110,66 @@ def expand_inputs(inputs: list[Path]) -> list[ScanInput]:
         else:
             raise UsageError(f"input {item} does not exist", hint="check the path")
     if not scans:
-        raise UsageError("no scans to predict", hint="pass .bin files or sequence folders")
+        raise UsageError("no scans to predict", hint="pass scan or point-cloud files, or sequence folders")
     return scans
 
 
-def refuse_inside(out: Path, roots: list[Path]) -> None:
+def refuse_inside(out: Path, roots: list[Path], what: str = "--out") -> None:
     """Never write into the user's data: refuse an output folder inside an input data set root."""
     target = out.expanduser().resolve()
     for root in roots:
         root = root.expanduser().resolve()
         if target == root or target.is_relative_to(root):
             raise UsageError(
-                f"--out {out} is inside the input data set {root}; refusing to write into your data",
+                f"{what} {out} is inside the input data set {root}; refusing to write into your data",
                 hint="pass an --out folder outside the data set",
             )
 
 
-def prediction_path(out: Path, scan: ScanInput, fmt: str) -> Path:
-    """Where a scan's prediction goes: the official layout for sequence scans, else ``OUT/<stem>``."""
+def prediction_path(out: Path | None, scan: ScanInput, fmt: str) -> Path:
+    """Where a scan's prediction goes.
+
+    Sequence scans: ``OUT/sequences/SS/predictions/NNNNNN.label`` (the official layout); loose ``.bin``
+    files: ``OUT/<stem>.label`` (``.npy``); custom point clouds: ``<stem>.label`` / ``<stem>.labels.npy``
+    next to the input, or in ``OUT`` when it is given (``out=None`` means "not given").
+    """
+    if scan.custom:
+        name = labels_path(scan.path, "label" if fmt == "label" else "npy")
+        return name if out is None else out / name.name
+    base = Path("predictions") if out is None else out
     suffix = ".label" if fmt == "label" else ".npy"
     if scan.sequence is not None:
-        return out / "sequences" / scan.sequence / "predictions" / f"{scan.frame}{suffix}"
-    return out / f"{scan.frame}{suffix}"
+        return base / "sequences" / scan.sequence / "predictions" / f"{scan.frame}{suffix}"
+    return base / f"{scan.frame}{suffix}"
+
+
+def check_targets(scans: list[ScanInput], targets: list[Path]) -> None:
+    """UsageError when two inputs would write the same file, or a prediction would overwrite an input."""
+    inputs = {s.path.expanduser().resolve() for s in scans}
+    seen: dict[Path, Path] = {}
+    for scan, target in zip(scans, targets, strict=True):
+        key = target.expanduser().resolve()
+        if key in inputs:
+            raise UsageError(
+                f"the prediction of {scan.path} would overwrite the input {target}",
+                hint="rename the input or pass --out DIR",
+            )
+        if key in seen:
+            raise UsageError(
+                f"inputs {seen[key]} and {scan.path} would both write {target}",
+                hint="give the inputs distinct names, or predict them in separate runs with different --out",
+            )
+        seen[key] = scan.path
+
+
+def encode_labels(pred: np.ndarray, fmt: str, train_to_raw: tuple[int, ...], num_classes: int, ignore: int) -> bytes:
+    """File bytes of one prediction: ``label`` = uint32 raw ids; ``npy`` = uint8 train ids (``ignore`` outside)."""
+    if fmt == "label":
+        return to_raw_labels(pred, train_to_raw).tobytes()
+    ids = np.where((pred >= 0) & (pred < num_classes), pred, ignore).astype(np.uint8)
+    buf = io.BytesIO()
+    np.save(buf, ids)
+    return buf.getvalue()
 
 
 def to_raw_labels(pred: np.ndarray, train_to_raw: tuple[int, ...]) -> np.ndarray:

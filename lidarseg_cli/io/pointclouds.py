@@ -122,7 +122,8 @@ def to_points(columns: dict[str, np.ndarray], path: Path, fmt: str) -> PointClou
         )
     scale = 1.0
     if ifield is not None:
-        raw = np.asarray(columns[ifield], dtype=np.float64).reshape(n, -1)[:, 0]
+        raw = np.asarray(columns[ifield], dtype=np.float64)
+        raw = raw.reshape(n, -1)[:, 0] if n else raw.reshape(0)  # first value of a COUNT > 1 field
         raw = np.where(np.isfinite(raw), raw, 0.0)
         points[:, 3], scale = normalize_intensity(raw)
     return PointCloud(path, fmt, points, tuple(columns), ifield, scale)

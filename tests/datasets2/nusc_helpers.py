@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import os
 import shutil
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import NoReturn
@@ -46,11 +47,15 @@ def make_dataroot(
     labelled: bool = True,
     seed: int = 0,
     fine_ids: list[int] | None = None,
+    points: tuple[int, int] = (25, 60),
+    labeller: Callable[[np.ndarray], np.ndarray] | None = None,
 ) -> Dataroot:
     """Write ``root`` with ``scenes`` of ``samples`` key frames each (the first one is the real scan).
 
     Besides the key-frame LIDAR_TOP data every sample has a CAM_FRONT key frame and a LIDAR_TOP sweep
-    (non-key frame), which the readers must skip. Generated labels draw from ``fine_ids`` (default: all 32).
+    (non-key frame), which the readers must skip. Generated scans have ``points`` (low, high) points
+    drawn around the real scan's; their labels draw from ``fine_ids`` (default: all 32), or are
+    ``labeller(points [n, 5]) -> fine ids`` (learnable, geometric labels).
     """
     rng = np.random.default_rng(seed)
     real_pcd, real_label = real_scan()
@@ -92,11 +97,14 @@ def make_dataroot(
                 first = False
             else:
                 sd = next(tok)
-                n = int(rng.integers(25, 60))
+                n = int(rng.integers(*points))
                 pts = real_pts[rng.integers(0, len(real_pts), n)] + rng.normal(0, 0.05, (n, 5)).astype(np.float32)
                 pts[:, 3] = rng.integers(0, 256, n)
                 pts[:, 4] = rng.integers(0, 32, n)
-                fine = rng.choice(np.asarray(fine_ids if fine_ids else range(32)), n).astype(np.uint8)
+                if labeller is not None:
+                    fine = np.asarray(labeller(pts), dtype=np.uint8)
+                else:
+                    fine = rng.choice(np.asarray(fine_ids if fine_ids else range(32)), n).astype(np.uint8)
                 fname = f"samples/LIDAR_TOP/n015-2018-08-02__LIDAR_TOP__{t}.pcd.bin"
             pts = np.ascontiguousarray(pts, dtype=np.float32)
             (root / fname).parent.mkdir(parents=True, exist_ok=True)

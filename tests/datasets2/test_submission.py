@@ -15,6 +15,7 @@ from lidarseg_cli.config.schema import DatasetConfig
 from lidarseg_cli.datasets import nuscenes
 from lidarseg_cli.datasets.nuscenes_splits import SCENE_SPLITS
 from lidarseg_cli.datasets.submissions import (
+    NuScenesSubmissionWriter,
     SubmissionMeta,
     read_nuscenes_submission,
     to_submission_ids,
@@ -138,3 +139,29 @@ def test_writer_checks() -> None:
         write_nuscenes_submission("/nonexistent", "val", {"a": np.zeros(3, int)}, expected={"a": 3, "b": 4})
     with pytest.raises(DataError, match="has 3 labels but the scan has 4 points"):
         write_nuscenes_submission("/nonexistent", "val", {"a": np.zeros(3, int)}, expected={"a": 4})
+
+
+def test_streaming_writer_writes_submission_json_only_when_complete(tmp_path: Path) -> None:
+    out = tmp_path / "sub"
+    writer = NuScenesSubmissionWriter(out, "mini_val", SubmissionMeta(use_external=True), expected={"a": 3, "b": 2})
+    assert writer.add("a", np.array([0, 15, 3])) == out / "lidarseg" / "mini_val" / "a_lidarseg.bin"
+    with pytest.raises(DataError, match="scan c is not in the mini_val eval set"):
+        writer.add("c", np.zeros(2, dtype=np.int64))
+    with pytest.raises(DataError, match="has 3 labels but the scan has 2 points"):
+        writer.add("b", np.zeros(3, dtype=np.int64))
+    with pytest.raises(DataError, match="1 of 2 scans of mini_val have no prediction"):
+        writer.finish()
+    assert (
+        not (out / "mini_val" / "submission.json").exists()
+        and not (out / "lidarseg" / "mini_val" / "c_lidarseg.bin").exists()
+    )
+    writer.add("b", np.array([9, 1]))
+    assert writer.finish() == out
+    assert json.loads((out / "mini_val" / "submission.json").read_text())["meta"]["use_external"] is True
+    back = read_nuscenes_submission(out, "mini_val", ["a", "b"])
+    assert back["a"].tolist() == [0, 15, 3] and back["b"].tolist() == [9, 1]
+    with pytest.raises(DataError, match="not in the val eval set"):  # the batch writer checks before writing
+        write_nuscenes_submission(
+            tmp_path / "x", "val", {"a": np.zeros(3, int), "z": np.zeros(1, int)}, expected={"a": 3}
+        )
+    assert not (tmp_path / "x").exists()
