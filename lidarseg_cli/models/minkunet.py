@@ -28,6 +28,7 @@ from lidarseg_cli.backends.points import Voxelization, voxelize
 from lidarseg_cli.data.batch import IGNORE_INDEX, PointBatch
 from lidarseg_cli.errors import ConfigError, DataError
 from lidarseg_cli.models.api import ModelFamily
+from lidarseg_cli.models.losses import lovasz_softmax
 
 __all__ = [
     "BasicBlock",
@@ -312,6 +313,7 @@ class MinkUNet(nn.Module):
         *,
         voxel_size: float = 0.05,
         max_voxels: int | None = None,
+        lovasz_weight: float = 0.0,
         backend: SparseBackend | None = None,
         variant: str = "",
     ) -> None:
@@ -320,6 +322,7 @@ class MinkUNet(nn.Module):
         self.num_classes = num_classes
         self.voxel_size = float(voxel_size)
         self.max_voxels = max_voxels
+        self.lovasz_weight = float(lovasz_weight)
         self.variant = variant
         self._backend = _BackendRef(backend)
         self.backbone = MinkUNetBackbone(config)
@@ -370,11 +373,19 @@ class MinkUNet(nn.Module):
         return self.forward_voxels(batch.points, voxels, backend)[voxels.inverse], point_index
 
     def loss(self, logits: torch.Tensor, labels: torch.Tensor) -> torch.Tensor:
-        """Cross-entropy averaged over points whose label is not ``IGNORE_INDEX`` (0 if there are none)."""
+        """Cross-entropy over points whose label is not ``IGNORE_INDEX`` (0 if there are none).
+
+        The report's recipe is cross-entropy alone; ``lovasz_weight > 0`` adds that multiple of the
+        Lovász-softmax loss, which optimises IoU directly and helps rare classes in short schedules.
+        """
         labels = labels.long()
         if not bool((labels != IGNORE_INDEX).any()):
             return logits.sum() * 0.0
-        return F.cross_entropy(logits, labels, ignore_index=IGNORE_INDEX)
+        loss = F.cross_entropy(logits, labels, ignore_index=IGNORE_INDEX)
+        if self.lovasz_weight:
+            probs = torch.softmax(logits.float(), dim=1)
+            loss = loss + self.lovasz_weight * lovasz_softmax(probs, labels, ignore_index=IGNORE_INDEX)
+        return loss
 
     def training_loss(self, batch: PointBatch, backend: SparseBackend | None = None) -> torch.Tensor:
         """One supervised step's loss: :meth:`forward_train` then :meth:`loss` on the kept points."""
@@ -421,7 +432,7 @@ CONFIGS: dict[str, MinkUNetConfig] = {
 }
 """Architecture of every variant, by variant name."""
 
-_OPTIONS = ("voxel_size", "max_voxels", "backend", "in_channels")
+_OPTIONS = ("voxel_size", "max_voxels", "lovasz_weight", "backend", "in_channels")
 
 
 def _is_positive_int(value: object) -> bool:
@@ -442,6 +453,9 @@ def _build(variant: str, num_classes: int, options: dict[str, Any]) -> MinkUNet:
     max_voxels = options.get("max_voxels")
     if max_voxels is not None and not _is_positive_int(max_voxels):
         raise ConfigError(f"max_voxels must be a positive integer or None, got {max_voxels!r}")
+    lovasz_weight = options.get("lovasz_weight", 0.0)
+    if isinstance(lovasz_weight, bool) or not isinstance(lovasz_weight, (int, float)) or lovasz_weight < 0:
+        raise ConfigError(f"lovasz_weight must be a number >= 0, got {lovasz_weight!r}")
     config = CONFIGS[variant]
     in_channels = options.get("in_channels", config.in_channels)
     if not _is_positive_int(in_channels):
@@ -453,6 +467,7 @@ def _build(variant: str, num_classes: int, options: dict[str, Any]) -> MinkUNet:
         num_classes,
         voxel_size=float(voxel_size),
         max_voxels=max_voxels,
+        lovasz_weight=float(lovasz_weight),
         backend=options.get("backend"),
         variant=variant,
     )
