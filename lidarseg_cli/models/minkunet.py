@@ -206,9 +206,7 @@ class MinkUNetBackbone(nn.Module):
         super().__init__()
         block = _BLOCKS[config.block]
         self.config = config
-        self.stem = nn.Sequential(
-            ConvBNReLU(config.in_channels, config.base), ConvBNReLU(config.base, config.base)
-        )
+        self.stem = nn.Sequential(ConvBNReLU(config.in_channels, config.base), ConvBNReLU(config.base, config.base))
         skips = [config.base]
         channels = config.base
         encoder = []
@@ -253,9 +251,7 @@ def _cap_voxels(voxels: Voxelization, max_voxels: int) -> tuple[Voxelization, to
     starts = torch.cumsum(counts, 0) - counts
     keep = torch.zeros(coords.shape[0], dtype=torch.bool, device=coords.device)
     for start, count in zip(starts.tolist(), counts.tolist(), strict=True):  # scans are contiguous
-        chosen = (
-            torch.randperm(count, device=coords.device)[:max_voxels] if count > max_voxels else slice(None)
-        )
+        chosen = torch.randperm(count, device=coords.device)[:max_voxels] if count > max_voxels else slice(None)
         keep[start : start + count][chosen] = True
     new_id = torch.cumsum(keep, 0) - 1
     point_index = torch.nonzero(keep[voxels.inverse]).squeeze(1)
@@ -304,6 +300,10 @@ class MinkUNet(nn.Module):
 
     The backend comes from the ``backend`` argument of the call, else the one given at
     construction, else the built-in native backend.
+
+    ``input_scale`` multiplies the point features (x, y, z, intensity) channel by channel before
+    the first convolution: raw coordinates span tens of metres and intensity [0, 1], so without it
+    the intensity cue is learnt slowly. ``lovasz_weight`` adds Lovász-softmax to the loss.
     """
 
     def __init__(
@@ -314,6 +314,7 @@ class MinkUNet(nn.Module):
         voxel_size: float = 0.05,
         max_voxels: int | None = None,
         lovasz_weight: float = 0.0,
+        input_scale: Sequence[float] | None = None,
         backend: SparseBackend | None = None,
         variant: str = "",
     ) -> None:
@@ -323,6 +324,8 @@ class MinkUNet(nn.Module):
         self.voxel_size = float(voxel_size)
         self.max_voxels = max_voxels
         self.lovasz_weight = float(lovasz_weight)
+        scale = torch.tensor(list(input_scale) if input_scale is not None else [], dtype=torch.float32)
+        self.register_buffer("input_scale", scale, persistent=False)  # rebuilt from the config, not saved
         self.variant = variant
         self._backend = _BackendRef(backend)
         self.backbone = MinkUNetBackbone(config)
@@ -341,8 +344,7 @@ class MinkUNet(nn.Module):
         """The batch's voxel grid at ``voxel_size`` (floor, minus each scan's minimum; sorted)."""
         if batch.points.shape[1] < self.config.in_channels:
             raise DataError(
-                f"MinkUNet needs {self.config.in_channels} point features, "
-                f"the batch has {batch.points.shape[1]}"
+                f"MinkUNet needs {self.config.in_channels} point features, the batch has {batch.points.shape[1]}"
             )
         return voxelize(batch.points[:, :3], self.voxel_size, batch.batch_index)
 
@@ -352,7 +354,10 @@ class MinkUNet(nn.Module):
         """Logits ``[V, num_classes]`` of the voxels, each fed the features of its first point."""
         if backend is None:
             backend = self.backend if self.backend is not None else _default_backend()
-        feats = points[voxels.first, : self.config.in_channels].to(self.head.weight.dtype)  # the model's dtype
+        feats = points[voxels.first, : self.config.in_channels]
+        if self.input_scale.numel():
+            feats = feats * self.input_scale.to(feats.dtype)
+        feats = feats.to(self.head.weight.dtype)  # the model's dtype
         x = backend.sparse_tensor(voxels.coords, feats)
         return self.head(self.backbone(x).feats)
 
@@ -432,7 +437,7 @@ CONFIGS: dict[str, MinkUNetConfig] = {
 }
 """Architecture of every variant, by variant name."""
 
-_OPTIONS = ("voxel_size", "max_voxels", "lovasz_weight", "backend", "in_channels")
+_OPTIONS = ("voxel_size", "max_voxels", "lovasz_weight", "input_scale", "backend", "in_channels")
 
 
 def _is_positive_int(value: object) -> bool:
@@ -462,12 +467,22 @@ def _build(variant: str, num_classes: int, options: dict[str, Any]) -> MinkUNet:
         raise ConfigError(f"in_channels must be a positive integer, got {in_channels!r}")
     if in_channels != config.in_channels:
         config = MinkUNetConfig(**{**config.__dict__, "in_channels": in_channels})
+    input_scale = options.get("input_scale")
+    if input_scale is not None and (
+        not isinstance(input_scale, (list, tuple))
+        or len(input_scale) != in_channels
+        or not all(isinstance(v, (int, float)) and not isinstance(v, bool) and v > 0 for v in input_scale)
+    ):
+        raise ConfigError(
+            f"input_scale must be {in_channels} positive numbers (one per point feature), got {input_scale!r}"
+        )
     return MinkUNet(
         config,
         num_classes,
         voxel_size=float(voxel_size),
         max_voxels=max_voxels,
         lovasz_weight=float(lovasz_weight),
+        input_scale=None if input_scale is None else [float(v) for v in input_scale],
         backend=options.get("backend"),
         variant=variant,
     )

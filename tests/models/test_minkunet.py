@@ -302,6 +302,44 @@ def test_voxels_are_fed_the_features_of_their_first_point() -> None:
     assert torch.equal(recorder.feats, points[[0, 1]])
 
 
+def test_lovasz_weight_adds_that_multiple_of_lovasz_softmax() -> None:
+    from lidarseg_cli.models.losses import lovasz_softmax
+
+    model = create_model("minkunet", "18-w16", num_classes=19, lovasz_weight=1.5)
+    logits = torch.randn(40, 19)
+    labels = torch.randint(0, 19, (40,))
+    labels[::7] = IGNORE_INDEX
+    valid = labels != IGNORE_INDEX
+    ce = torch.nn.functional.cross_entropy(logits[valid], labels[valid])
+    lovasz = lovasz_softmax(torch.softmax(logits, dim=1), labels)
+    assert float(lovasz) > 0.01  # the term is not vanishing for random logits
+    assert torch.allclose(model.loss(logits, labels), ce + 1.5 * lovasz)
+    assert torch.allclose(_model("18-w16").loss(logits, labels), ce)  # default: the report's CE only
+
+
+def test_input_scale_multiplies_the_features_fed_to_the_network() -> None:
+    points = torch.tensor([[0.01, 0.01, 0.01, 0.1], [4.5, -2.5, 0.5, 0.2]])
+    recorder = _RecordingBackend()
+    model = create_model(
+        "minkunet", "18-w16", num_classes=19, voxel_size=0.1, input_scale=[0.5, 0.25, 2.0, 10.0], backend=recorder
+    )
+    with pytest.raises(_Recorded):
+        model(PointBatch(points, torch.tensor([0, 2])))
+    scale = torch.tensor([0.5, 0.25, 2.0, 10.0])
+    fed = recorder.feats[recorder.feats[:, 0].argsort()]  # two voxels, one point each
+    assert torch.allclose(fed, points * scale)
+    assert "input_scale" not in model.state_dict()  # rebuilt from the config: checkpoints keep their keys
+
+
+@pytest.mark.parametrize(
+    "options",
+    [{"lovasz_weight": -1.0}, {"lovasz_weight": True}, {"input_scale": [1.0, 1.0]}, {"input_scale": [1, 1, 0, 1]}],
+)
+def test_bad_loss_and_input_options_are_config_errors(options: dict[str, Any]) -> None:
+    with pytest.raises(ConfigError):
+        create_model("minkunet", "18-w16", num_classes=19, **options)
+
+
 # -------------------------------------------------------------------------------------------------
 # With the native backend: real scans
 
