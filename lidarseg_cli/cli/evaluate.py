@@ -71,6 +71,7 @@ def evaluate(
         amp=amp,
         tta=tta_cfg,
         stats=tta_stats,
+        limits=config.eval,
     )
     seconds = time.perf_counter() - started
     metrics = compute_metrics(confusion, labels.convention, labels.class_names)

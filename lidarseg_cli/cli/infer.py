@@ -481,7 +481,7 @@ def _predict(
     from lidarseg_cli.engine.evaluation import predict
 
     batch = collate([{"points": points, "labels": None, "scan_id": scan_id, "path": path}])
-    return predict(restored.model, batch, restored.device, amp, tta_cfg, tta_stats).numpy()
+    return predict(restored.model, batch, restored.device, amp, tta_cfg, tta_stats, limits=restored.config.eval).numpy()
 
 
 def _progress(log: Console, as_json: bool, i: int, n: int, scan_id: str, points: int, started: float) -> None:

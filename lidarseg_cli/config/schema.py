@@ -117,6 +117,24 @@ class EvalConfig(_Section):
     tta_rotations: list[float] = Field(default_factory=lambda: [-0.7853981633974483, 0.0, 0.7853981633974483])
     tta_scales: list[float] = Field(default_factory=lambda: [0.95, 1.0, 1.05])
     tta_translations: list[tuple[float, float, float]] = Field(default_factory=list)
+    max_points: int | None = Field(
+        1_000_000,
+        gt=0,
+        description="points per chunk of the per-point inference stages (Cylinder3D's point encoder); "
+        "same predictions, bounded memory; None = one chunk",
+    )
+    max_voxels: int | None = Field(
+        None,
+        gt=0,
+        description="voxels per sparse-network pass at inference (MinkUNet, SPVCNN): larger scans are cut "
+        "into x-y tiles that overlap by the receptive field, so predictions equal one pass; None = one pass",
+    )
+    tile_overlap: float | None = Field(
+        None,
+        ge=0,
+        description="overlap of the max_voxels tiles in metres; None = the network's receptive field (exact); "
+        "smaller = smaller tiles, but predictions near tile borders may differ from one pass",
+    )
 
 
 class SemiConfig(_Section):

@@ -42,14 +42,35 @@ def predict(
     amp: bool = False,
     tta: EvalConfig | None = None,
     stats: dict[str, Any] | None = None,
+    *,
+    limits: EvalConfig | None = None,
 ) -> torch.Tensor:
     """Train-id prediction ``[N]`` (int64, on CPU) of every point; may be ``>= C`` for an ignore logit.
 
     With ``tta`` (the preset's eval section), the per-point softmax is averaged over the test-time
     augmentation views (:func:`lidarseg_cli.augmentations.tta.predict_tta`) before the argmax.
+
+    Without TTA, the built-in voxel models take the memory-bounded path of
+    :mod:`lidarseg_cli.engine.chunking` with the ``max_points`` / ``max_voxels`` / ``tile_overlap``
+    of ``limits`` (an eval section; ``None`` = the schema defaults): the same predictions as one
+    plain pass, without its ``[N, C]`` point logits and, with ``max_voxels``, in tiles.
     """
     if tta is None:
-        return forward_logits(model, batch, device, amp).argmax(dim=1).cpu()
+        from lidarseg_cli.engine.chunking import chunked_predict, supports_chunking
+
+        if not supports_chunking(model):
+            return forward_logits(model, batch, device, amp).argmax(dim=1).cpu()
+        cfg = limits if limits is not None else EvalConfig()
+        model.eval()
+        with torch.inference_mode(), autocast(device, amp):
+            pred = chunked_predict(
+                model,
+                batch.to(device),
+                max_points=cfg.max_points,
+                max_voxels=cfg.max_voxels,
+                tile_overlap=cfg.tile_overlap,
+            )
+        return pred.cpu()
     from lidarseg_cli.augmentations.tta import predict_tta
 
     model.eval()
@@ -79,8 +100,12 @@ def confusion_over(
     on_batch: Callable[[PointBatch, torch.Tensor], None] | None = None,
     tta: EvalConfig | None = None,
     stats: dict[str, Any] | None = None,
+    limits: EvalConfig | None = None,
 ) -> ConfusionMatrix:
-    """Accumulate the confusion matrix of ``model`` over all points of ``batches``."""
+    """Accumulate the confusion matrix of ``model`` over all points of ``batches``.
+
+    ``limits`` (an eval section) bounds the memory of each prediction, see :func:`predict`.
+    """
     confusion = ConfusionMatrix(num_classes, ignore_index)
     was_training = model.training
     try:
@@ -89,7 +114,7 @@ def confusion_over(
                 from lidarseg_cli.errors import DataError
 
                 raise DataError("evaluation needs labels, but this split has none", hint="pick a labelled split")
-            pred = predict(model, batch, device, amp, tta, stats)
+            pred = predict(model, batch, device, amp, tta, stats, limits=limits)
             confusion.update(pred, batch.labels)
             if on_batch is not None:
                 on_batch(batch, pred)

@@ -504,6 +504,7 @@ class Trainer:
             ignore_index=self.labels.ignore_index,
             device=self.device,
             amp=self.amp,
+            limits=self.config.eval,
         )
         confusion = reduce_confusion(confusion, self.dist)
         metrics = compute_metrics(confusion, self.labels.convention, self.labels.class_names)

@@ -1,0 +1,339 @@
+"""Memory-bounded inference for huge scans (aggregated sweeps): voxel-level argmax, chunks, tiles.
+
+Three measures, each giving the predictions of the one-pass path (:func:`forward_logits` + argmax):
+
+* **Voxel-level argmax** (MinkUNet, Cylinder3D): every point of a voxel gets that voxel's logits,
+  so the argmax is taken over the ``[V, C]`` voxel logits and only the int64 voxel prediction is
+  gathered to the points; no ``[N, C]`` point-logit tensor exists.
+* **Point chunks** (``eval.max_points``): Cylinder3D's per-point PointNet (256 channels per point)
+  runs ``max_points`` points at a time; the per-cell max-pool is accumulated across chunks (a max
+  does not depend on the order).
+* **Tiles** (``eval.max_voxels``, MinkUNet and SPVCNN): a scan with more voxels is cut into x-y
+  tiles; each tile's network pass sees the tile's voxels plus an overlap of the network's receptive
+  field (:func:`receptive_field`) in the scan's own voxel grid, and keeps the predictions of its
+  core only, so every kept prediction saw exactly the inputs it sees in one pass. The peak memory
+  of the sparse network is then that of ``max_voxels`` voxels instead of the whole scan's. A
+  smaller ``eval.tile_overlap`` (metres) allows smaller tiles, approximately (near tile borders).
+
+Scans of a batch are processed one at a time on this path (the models never mix scans).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Iterator
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch import nn
+
+from lidarseg_cli.backends.points import Voxelization
+from lidarseg_cli.data.batch import PointBatch
+from lidarseg_cli.errors import ConfigError
+
+__all__ = [
+    "TILE_CELL",
+    "Tile",
+    "chunked_predict",
+    "halo_cells",
+    "minkunet_tiles",
+    "plan_tiles",
+    "receptive_field",
+    "spvcnn_tiles",
+    "supports_chunking",
+]
+
+TILE_CELL = 16
+"""Tile granularity in stride-1 voxels: the coarsest stride of the MinkUNet/SPVCNN encoders."""
+
+
+def _voxel_models() -> tuple[type[nn.Module], type[nn.Module], type[nn.Module]]:
+    from lidarseg_cli.models.cylinder3d import Cylinder3D
+    from lidarseg_cli.models.minkunet import MinkUNet
+    from lidarseg_cli.models.spvcnn import SPVCNN
+
+    return MinkUNet, SPVCNN, Cylinder3D
+
+
+def supports_chunking(model: nn.Module) -> bool:
+    """Whether :func:`chunked_predict` knows ``model``: a built-in voxel segmentor (not a subclass,
+    which may change what its forward does)."""
+    return type(model) in _voxel_models()
+
+
+def receptive_field(model: nn.Module) -> int | None:
+    """Conservative receptive-field radius in stride-1 voxels (``None``: the model cannot be tiled).
+
+    Every 3³ convolution at stride ``s`` reaches ``s`` voxels further, a k=2/s=2 down- or
+    up-sampling ``2s`` (the parent cell spans ``2s`` voxels); SPVCNN adds ``3s`` per point-voxel
+    fusion at stride ``s`` (trilinear corners one cell away, the scatter-mean over the cell).
+    """
+    minkunet, spvcnn, _ = _voxel_models()
+    if not isinstance(model, (minkunet, spvcnn)):
+        return None
+    cfg = model.config
+    per_block = 2 if cfg.block == "basic" else 1  # 3³ convolutions per residual block
+    radius = 2  # the stem's two 3³ convolutions
+    stride = 1
+    for n in cfg.encoder_blocks:
+        stride *= 2
+        radius += 2 * stride + per_block * n * stride
+    for n in cfg.decoder_blocks:
+        radius += 2 * stride
+        stride //= 2
+        radius += per_block * n * stride
+    if isinstance(model, spvcnn):
+        radius += 3 * (1 + 16 + 4 + 1)  # fusions at the stem, bottleneck, decoder stage 2 and the head
+    return radius
+
+
+@dataclass(frozen=True)
+class Tile:
+    """A tile in cell units (``[a0, a1) × [b0, b1)`` of :data:`TILE_CELL`-voxel columns).
+
+    ``core`` is the part whose predictions are kept, ``window`` the core plus the overlap (what the
+    network sees), ``voxels`` the number of voxels in the window.
+    """
+
+    core: tuple[int, int, int, int]
+    window: tuple[int, int, int, int]
+    voxels: int
+
+
+def plan_tiles(cells: np.ndarray, max_voxels: int, halo: int) -> list[Tile]:
+    """Tiles covering every voxel once with at most ``max_voxels`` voxels per window.
+
+    ``cells`` ``[V, 2]`` are the voxels' non-negative x-y cell indices, ``halo`` the overlap in
+    cells. Guillotine cuts, greedy: a box whose window is too full gives away the largest slab
+    (along its longer side, else the other) whose window fits, and the rest is cut again; when no
+    slab fits, the box is halved at the median of its voxels. Raises :class:`ConfigError` when
+    even a one-cell core's window exceeds ``max_voxels``.
+    """
+    if cells.shape[0] == 0:
+        return []
+    shape = (int(cells[:, 0].max()) + 1, int(cells[:, 1].max()) + 1)
+    hist = np.zeros(shape, dtype=np.int64)
+    np.add.at(hist, (cells[:, 0], cells[:, 1]), 1)
+    table = np.zeros((shape[0] + 1, shape[1] + 1), dtype=np.int64)
+    table[1:, 1:] = hist.cumsum(0).cumsum(1)
+
+    def window(box: tuple[int, int, int, int]) -> tuple[int, int, int, int]:
+        a0, a1, b0, b1 = box
+        return (max(a0 - halo, 0), min(a1 + halo, shape[0]), max(b0 - halo, 0), min(b1 + halo, shape[1]))
+
+    def count(box: tuple[int, int, int, int]) -> int:
+        a0, a1, b0, b1 = window(box)
+        return int(table[a1, b1] - table[a0, b1] - table[a1, b0] + table[a0, b0])
+
+    def shrink(box: tuple[int, int, int, int]) -> tuple[int, int, int, int] | None:
+        a0, a1, b0, b1 = box
+        occupied = np.nonzero(hist[a0:a1, b0:b1])
+        if occupied[0].size == 0:
+            return None
+        return (
+            a0 + int(occupied[0].min()),
+            a0 + int(occupied[0].max()) + 1,
+            b0 + int(occupied[1].min()),
+            b0 + int(occupied[1].max()) + 1,
+        )
+
+    def slab(box: tuple[int, int, int, int], axis: int, k: int) -> tuple[int, int, int, int]:
+        a0, a1, b0, b1 = box
+        return (a0, a0 + k, b0, b1) if axis == 0 else (a0, a1, b0, b0 + k)
+
+    def rest(box: tuple[int, int, int, int], axis: int, k: int) -> tuple[int, int, int, int]:
+        a0, a1, b0, b1 = box
+        return (a0 + k, a1, b0, b1) if axis == 0 else (a0, a1, b0 + k, b1)
+
+    def largest_slab(box: tuple[int, int, int, int], axis: int) -> int:
+        """The widest slab at the start of ``box`` along ``axis`` whose window fits (0: none)."""
+        lo, hi = 0, (box[1] - box[0] if axis == 0 else box[3] - box[2]) - 1
+        while lo < hi:
+            mid = (lo + hi + 1) // 2
+            lo, hi = (mid, hi) if count(slab(box, axis, mid)) <= max_voxels else (lo, mid - 1)
+        return lo
+
+    tiles: list[Tile] = []
+    pending = [(0, shape[0], 0, shape[1])]
+    while pending:
+        box = shrink(pending.pop())
+        if box is None:
+            continue
+        n = count(box)
+        if n <= max_voxels:
+            tiles.append(Tile(box, window(box), n))
+            continue
+        sizes = (box[1] - box[0], box[3] - box[2])
+        if sizes == (1, 1):
+            raise ConfigError(
+                f"eval.max_voxels = {max_voxels} cannot be met: the smallest inference tile with its "
+                f"overlap holds {n} voxels",
+                hint="raise eval.max_voxels, or lower eval.tile_overlap (then predictions near tile "
+                "borders may differ from one pass)",
+            )
+        axes = (0, 1) if sizes[0] >= sizes[1] else (1, 0)
+        for axis in axes:
+            k = largest_slab(box, axis)
+            if k:
+                pending += [rest(box, axis, k), slab(box, axis, k)]  # the slab fits: next pop
+                break
+        else:
+            axis = axes[0]
+            profile = hist[box[0] : box[1], box[2] : box[3]].sum(axis=1 - axis)
+            cumulative = np.cumsum(profile)
+            cut = min(max(int(np.searchsorted(cumulative, cumulative[-1] / 2)) + 1, 1), profile.size - 1)
+            pending += [rest(box, axis, cut), slab(box, axis, cut)]
+    return tiles
+
+
+def _inside(cells: torch.Tensor, box: tuple[int, int, int, int]) -> torch.Tensor:
+    a0, a1, b0, b1 = box
+    return (cells[:, 0] >= a0) & (cells[:, 0] < a1) & (cells[:, 1] >= b0) & (cells[:, 1] < b1)
+
+
+def halo_cells(model: nn.Module, overlap_m: float | None) -> int:
+    """The tiles' overlap in cells: ``overlap_m`` metres, or the receptive field when ``None``."""
+    if overlap_m is None:
+        radius = receptive_field(model)
+        assert radius is not None
+    else:
+        radius = math.ceil(overlap_m / float(model.voxel_size))
+    return math.ceil(radius / TILE_CELL)
+
+
+def _backend(model: nn.Module) -> object:
+    from lidarseg_cli.models.minkunet import _default_backend
+
+    return model.backend if model.backend is not None else _default_backend()
+
+
+def _cells(voxels: Voxelization) -> torch.Tensor:
+    """The x-y tile cell ``[V, 2]`` of every voxel."""
+    return torch.div(voxels.coords[:, 1:3].long(), TILE_CELL, rounding_mode="floor")
+
+
+def minkunet_tiles(
+    model: nn.Module, voxels: Voxelization, points: torch.Tensor, max_voxels: int, overlap_m: float | None = None
+) -> Iterator[tuple[torch.Tensor, torch.Tensor]]:
+    """``(voxel ids, their logits)`` of each tile's core: MinkUNet passes of at most ``max_voxels`` voxels."""
+    cells = _cells(voxels)
+    for tile in plan_tiles(cells.cpu().numpy(), max_voxels, halo_cells(model, overlap_m)):
+        seen = torch.nonzero(_inside(cells, tile.window)).squeeze(1)
+        window = dataclasses.replace(
+            voxels,
+            coords=voxels.coords[seen],
+            inverse=voxels.inverse.new_empty(0),  # unused by forward_voxels
+            first=voxels.first[seen],
+            counts=voxels.counts[seen],
+        )
+        logits = model.forward_voxels(points, window)
+        keep = _inside(cells[seen], tile.core)
+        yield seen[keep], logits[keep]
+
+
+def spvcnn_tiles(
+    model: nn.Module, voxels: Voxelization, points: torch.Tensor, max_voxels: int, overlap_m: float | None = None
+) -> Iterator[tuple[torch.Tensor, torch.Tensor]]:
+    """``(point ids, their logits)`` of each tile's core: SPVCNN passes of at most ``max_voxels`` voxels.
+
+    A pass gets every point of its window's voxels (the point branch is per point, so tiles bound
+    it too); ``points`` is one scan.
+    """
+    cells = _cells(voxels)
+    batch_index = torch.zeros(points.shape[0], dtype=torch.int64, device=points.device)
+    for tile in plan_tiles(cells.cpu().numpy(), max_voxels, halo_cells(model, overlap_m)):
+        in_window = _inside(cells, tile.window)
+        members = torch.nonzero(in_window[voxels.inverse]).squeeze(1)
+        seen = torch.nonzero(in_window).squeeze(1)
+        window = dataclasses.replace(
+            voxels,
+            coords=voxels.coords[seen],
+            inverse=(torch.cumsum(in_window, 0) - 1)[voxels.inverse[members]],
+            first=torch.searchsorted(members, voxels.first[seen]),
+            counts=voxels.counts[seen],
+        )
+        logits = model.forward_points(points[members], batch_index[members], window)
+        keep = _inside(cells, tile.core)[voxels.inverse[members]]
+        yield members[keep], logits[keep]
+
+
+def _minkunet_voxel_pred(
+    model: nn.Module, scan: PointBatch, max_voxels: int | None, overlap_m: float | None
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(voxel predictions [V], point→voxel inverse [N])`` of MinkUNet, tiled when over the cap."""
+    voxels = model.voxelize(scan)
+    if max_voxels is None or voxels.num_voxels <= max_voxels:
+        return model.forward_voxels(scan.points, voxels).argmax(dim=1), voxels.inverse
+    pred = torch.full((voxels.num_voxels,), -1, dtype=torch.int64, device=scan.points.device)
+    for index, logits in minkunet_tiles(model, voxels, scan.points, max_voxels, overlap_m):
+        pred[index] = logits.argmax(dim=1)
+    return pred, voxels.inverse
+
+
+def _spvcnn_pred(model: nn.Module, scan: PointBatch, max_voxels: int | None, overlap_m: float | None) -> torch.Tensor:
+    """Point predictions ``[N]`` of SPVCNN, tiled when over the cap."""
+    voxels = model.voxelize(scan)
+    if max_voxels is None or voxels.num_voxels <= max_voxels:
+        return model.forward_points(scan.points, scan.batch_index, voxels).argmax(dim=1)
+    pred = torch.full((scan.points.shape[0],), -1, dtype=torch.int64, device=scan.points.device)
+    for index, logits in spvcnn_tiles(model, voxels, scan.points, max_voxels, overlap_m):
+        pred[index] = logits.argmax(dim=1)
+    return pred
+
+
+def _cylinder3d_voxel_pred(
+    model: nn.Module, scan: PointBatch, max_points: int | None
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(cell predictions [V], point→cell inverse [N])`` with the point encoder in chunks."""
+    voxels, feats = model.voxelize(scan)
+    encoder = model.encoder
+    n = int(feats.shape[0])
+    step = n if max_points is None else max(1, int(max_points))
+    pooled: torch.Tensor | None = None
+    for start in range(0, max(n, 1), step):
+        part = encoder.mlp(feats[start : start + step])
+        index = voxels.inverse[start : start + step]
+        if pooled is None:
+            pooled = part.new_full((voxels.num_voxels, part.shape[1]), float("-inf"))
+        pooled.scatter_reduce_(0, index[:, None].expand_as(part), part, reduce="amax", include_self=True)
+        del part
+    assert pooled is not None
+    pooled = torch.where(torch.isneginf(pooled), torch.zeros_like(pooled), pooled)  # cells without points
+    cell_feats = encoder.compress(pooled)
+    del pooled
+    x = _backend(model).sparse_tensor(voxels.coords, cell_feats)  # type: ignore[attr-defined]
+    return model.backbone(x).feats.argmax(dim=1), voxels.inverse
+
+
+def chunked_predict(
+    model: nn.Module,
+    batch: PointBatch,
+    *,
+    max_points: int | None,
+    max_voxels: int | None,
+    tile_overlap: float | None = None,
+) -> torch.Tensor:
+    """Train-id predictions ``[N]`` (int64, on the batch's device) of a built-in voxel model.
+
+    Call in eval mode under ``torch.inference_mode()`` (and autocast if wanted), with ``batch`` on
+    the model's device. ``max_voxels`` tiles MinkUNet/SPVCNN scans (other models ignore it);
+    ``tile_overlap`` (metres) replaces the receptive field as the tiles' overlap.
+    """
+    minkunet, spvcnn, cylinder3d = _voxel_models()
+    out = torch.empty(batch.points.shape[0], dtype=torch.int64, device=batch.points.device)
+    for b in range(batch.batch_size):
+        part = batch.scan(b)
+        scan = PointBatch(batch.points[part], batch.points.new_tensor([0, part.stop - part.start], dtype=torch.int64))
+        if isinstance(model, spvcnn):
+            out[part] = _spvcnn_pred(model, scan, max_voxels, tile_overlap)
+            continue
+        if isinstance(model, minkunet):
+            voxel_pred, inverse = _minkunet_voxel_pred(model, scan, max_voxels, tile_overlap)
+        elif isinstance(model, cylinder3d):
+            voxel_pred, inverse = _cylinder3d_voxel_pred(model, scan, max_points)
+        else:
+            raise TypeError(f"chunked inference does not know {type(model).__name__}")
+        out[part] = voxel_pred[inverse]
+    return out
