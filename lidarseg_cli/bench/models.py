@@ -204,8 +204,7 @@ def benchmark_models(
     sync = _sync(dev)
     registry = PluginRegistry()
     names = list(backends) if backends else registry.names("backends")
-    if "native" not in names:
-        names.insert(0, "native")  # the reference for parity and ratios
+    names = ["native", *[n for n in names if n != "native"]]  # first: the reference for parity and ratios
     batch, scan_path = load_scan(scan, dev)
     reference, model_info = build_bench_model(preset, voxel_size)
     reference = reference.to(dev)

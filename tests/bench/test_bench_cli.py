@@ -39,6 +39,10 @@ def test_bench_backend_all_json_and_plot(tiny_scan: Path, tmp_path: Path) -> Non
     assert doc["model"]["parameters"] == 5_435_235
     assert doc["scan"]["voxels"] > 500
     rows = {(r["backend"], r["precision"]): r for r in doc["results"]}
+    assert doc["results"][0]["backend"] == "native"  # the reference runs first, whatever the names sort to
+    for row in doc["results"]:
+        if row["available"]:  # every backend that ran is compared with native
+            assert row["parity"]["reference"] == "native float32", row["backend"]
     native = rows[("native", "float32")]
     assert native["available"] and native["parity"]["max_abs"] == 0.0
     assert native["train"]["per_s"] > 0 and native["infer"]["per_s"] > 0 and native["train"]["runs"] == 2
