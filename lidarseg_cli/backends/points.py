@@ -215,9 +215,7 @@ def devoxelize_trilinear(
 
     Differentiable w.r.t. ``voxel_feats``; see :func:`trilinear_weights` for the convention.
     """
-    idx, w = trilinear_weights(
-        xyz, voxel_coords, voxel_size, grid_min, batch_index, stride=stride, centered=centered
-    )
+    idx, w = trilinear_weights(xyz, voxel_coords, voxel_size, grid_min, batch_index, stride=stride, centered=centered)
     gathered = voxel_feats.index_select(0, idx.clamp_min(0).view(-1)).view(idx.shape[0], 8, -1)
     return torch.einsum("nk,nkc->nc", w.to(voxel_feats.dtype), gathered)
 

@@ -219,8 +219,9 @@ def benchmark_models(
             backend = registry.load("backends", name)
             caps = backend.capabilities()
         except Exception as exc:  # a broken plugin is reported, not fatal
-            rows.append({"backend": name, "precision": "float32", "available": False,
-                         "reason": f"{type(exc).__name__}: {exc}"})
+            rows.append(
+                {"backend": name, "precision": "float32", "available": False, "reason": f"{type(exc).__name__}: {exc}"}
+            )
             continue
         if not caps.available or not caps.supports(device=dev.type, dtype="float32"):
             reason = caps.reason or f"does not run float32 on {dev.type} (devices: {', '.join(caps.devices)})"
@@ -246,8 +247,11 @@ def benchmark_models(
             if native_logits is not None:
                 diff = (logits - native_logits).abs()
                 scale = float(native_logits.abs().max())
-                row["parity"] = {"max_abs": float(diff.max()), "max_rel": float(diff.max()) / max(scale, 1e-30),
-                                 "reference": "native float32"}
+                row["parity"] = {
+                    "max_abs": float(diff.max()),
+                    "max_rel": float(diff.max()) / max(scale, 1e-30),
+                    "reference": "native float32",
+                }
             runners.append((row, runner))
 
     for kind in ("infer", "train"):
@@ -285,10 +289,22 @@ def benchmark_models(
     return {
         "model": model_info,
         "scan": {"path": str(scan_path), "points": int(batch.points.shape[0]), "voxels": num_voxels},
-        "settings": {"threads": threads, "repeats": repeats, "warmup": warmup, "amp": amp, "device": str(dev),
-                     "optimizer": f"AdamW(lr={lr})", "voxel_cap": None, "interleaved": True},
-        "environment": {"torch": torch.__version__, "python": platform.python_version(), "cpu": _cpu_model(),
-                        "platform": sys.platform},
+        "settings": {
+            "threads": threads,
+            "repeats": repeats,
+            "warmup": warmup,
+            "amp": amp,
+            "device": str(dev),
+            "optimizer": f"AdamW(lr={lr})",
+            "voxel_cap": None,
+            "interleaved": True,
+        },
+        "environment": {
+            "torch": torch.__version__,
+            "python": platform.python_version(),
+            "cpu": _cpu_model(),
+            "platform": sys.platform,
+        },
         "results": rows,
     }
 
@@ -310,8 +326,18 @@ def render_models_table(result: dict[str, Any]) -> Any:
         title=f"{info['family']}-{info['variant']} ({info['parameters']:,} params) on {Path(scan['path']).name}: "
         f"{scan['points']:,} points, {scan['voxels']:,} voxels, {result['settings']['threads']} threads"
     )
-    for col in ("backend", "precision", "status", "max abs err", "max rel err", "train it/s (IQR)",
-                "infer scans/s (IQR)", "peak train MiB", "peak infer MiB", "native fp32 ×"):
+    for col in (
+        "backend",
+        "precision",
+        "status",
+        "max abs err",
+        "max rel err",
+        "train it/s (IQR)",
+        "infer scans/s (IQR)",
+        "peak train MiB",
+        "peak infer MiB",
+        "native fp32 ×",
+    ):
         table.add_column(col, justify="left" if col in ("backend", "precision", "status") else "right")
     for row in result["results"]:
         parity = row.get("parity") or {}
@@ -336,8 +362,10 @@ def plot_models(result: dict[str, Any], path: Path) -> Path:
     """Bar chart (PNG) of training it/s and inference scans/s per backend and precision."""
     rows = [r for r in result["results"] if "train" in r]
     labels = [f"{r['backend']}\n{r['precision']}" for r in rows]
-    panels = [("training iterations/s", [r["train"]["per_s"] for r in rows]),
-              ("inference scans/s", [r["infer"]["per_s"] for r in rows])]
+    panels = [
+        ("training iterations/s", [r["train"]["per_s"] for r in rows]),
+        ("inference scans/s", [r["infer"]["per_s"] for r in rows]),
+    ]
     try:
         import matplotlib
 

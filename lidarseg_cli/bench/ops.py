@@ -29,8 +29,15 @@ from lidarseg_cli.errors import BackendError, DataError
 
 SCHEMA = "lidarseg.bench-ops/1"
 DEFAULT_SCAN = (
-    Path(__file__).resolve().parents[2] / ".." / "shared" / "data" / "semantickitti" / "sequences" / "00"
-    / "velodyne" / "000000.bin"
+    Path(__file__).resolve().parents[2]
+    / ".."
+    / "shared"
+    / "data"
+    / "semantickitti"
+    / "sequences"
+    / "00"
+    / "velodyne"
+    / "000000.bin"
 )
 WIDTHS: tuple[tuple[int, int], ...] = ((4, 32), (32, 32), (64, 64), (128, 128))
 OPS: dict[str, dict[str, Any]] = {
@@ -69,8 +76,7 @@ def _timeit(fn: Callable[[], Any], repeats: int, warmup: int, sync: Callable[[],
         sync()
         times.append(time.perf_counter() - start)
     q = np.percentile(times, [25, 75]) if len(times) > 1 else [times[0], times[0]]
-    return {"median_ms": 1e3 * statistics.median(times), "iqr_ms": 1e3 * float(q[1] - q[0]),
-            "min_ms": 1e3 * min(times)}
+    return {"median_ms": 1e3 * statistics.median(times), "iqr_ms": 1e3 * float(q[1] - q[0]), "min_ms": 1e3 * min(times)}
 
 
 def matmul_ceiling(dtype: torch.dtype, device: torch.device, size: int = 2048, repeats: int = 5) -> float:
@@ -167,8 +173,17 @@ def benchmark_ops(
 
 
 def _bench_one(
-    be: SparseBackend, coords: torch.Tensor, op: str, cin: int, cout: int, dtype: str, dev: torch.device,
-    repeats: int, warmup: int, sync: Callable[[], None], ceilings: dict[str, float],
+    be: SparseBackend,
+    coords: torch.Tensor,
+    op: str,
+    cin: int,
+    cout: int,
+    dtype: str,
+    dev: torch.device,
+    repeats: int,
+    warmup: int,
+    sync: Callable[[], None],
+    ceilings: dict[str, float],
 ) -> dict[str, Any]:
     spec = OPS[op]
     gen = torch.Generator(device=dev).manual_seed(0)
@@ -223,10 +238,19 @@ def _bench_one(
     t_train = _timeit(train, repeats, warmup, sync)
     pairs = _num_pairs(be, x, spec)
     row: dict[str, Any] = {
-        "op": op, "cin": cin, "cout": cout, "dtype": dtype, "sites_in": x.num_sites, "sites_out": out_sites,
-        "pairs": pairs, "map_build_ms": t_build["median_ms"], "map_build_iqr_ms": t_build["iqr_ms"],
-        "forward_ms": t_fwd["median_ms"], "forward_iqr_ms": t_fwd["iqr_ms"],
-        "train_ms": t_train["median_ms"], "train_iqr_ms": t_train["iqr_ms"],
+        "op": op,
+        "cin": cin,
+        "cout": cout,
+        "dtype": dtype,
+        "sites_in": x.num_sites,
+        "sites_out": out_sites,
+        "pairs": pairs,
+        "map_build_ms": t_build["median_ms"],
+        "map_build_iqr_ms": t_build["iqr_ms"],
+        "forward_ms": t_fwd["median_ms"],
+        "forward_iqr_ms": t_fwd["iqr_ms"],
+        "train_ms": t_train["median_ms"],
+        "train_iqr_ms": t_train["iqr_ms"],
     }
     if pairs is not None:
         flops = 2.0 * pairs * cin * cout
@@ -247,16 +271,31 @@ def render_ops_table(result: dict[str, Any]) -> Any:
         title=f"{result['backend']} ops · {result['voxels']:,} voxels · {m['cpu']} · {m['threads']} threads · "
         f"torch {m['torch']} · mm ceiling GFLOP/s: {ceil}"
     )
-    for col in ("op", "C_in→C_out", "dtype", "pairs", "map ms", "fwd ms (±IQR)", "fwd+bwd ms (±IQR)",
-                "fwd GFLOP/s", "fwd+bwd GFLOP/s", "% ceiling"):
+    for col in (
+        "op",
+        "C_in→C_out",
+        "dtype",
+        "pairs",
+        "map ms",
+        "fwd ms (±IQR)",
+        "fwd+bwd ms (±IQR)",
+        "fwd GFLOP/s",
+        "fwd+bwd GFLOP/s",
+        "% ceiling",
+    ):
         table.add_column(col, justify="left" if col in ("op", "dtype") else "right")
     for r in result["ops"]:
         frac = r.get("train_ceiling_fraction")
         table.add_row(
-            r["op"], f"{r['cin']}→{r['cout']}", r["dtype"], f"{r['pairs']:,}" if r["pairs"] else "-",
-            f"{r['map_build_ms']:.1f}", f"{r['forward_ms']:.1f} ±{r['forward_iqr_ms']:.1f}",
+            r["op"],
+            f"{r['cin']}→{r['cout']}",
+            r["dtype"],
+            f"{r['pairs']:,}" if r["pairs"] else "-",
+            f"{r['map_build_ms']:.1f}",
+            f"{r['forward_ms']:.1f} ±{r['forward_iqr_ms']:.1f}",
             f"{r['train_ms']:.1f} ±{r['train_iqr_ms']:.1f}",
-            f"{r.get('forward_gflops', 0):.0f}", f"{r.get('train_gflops', 0):.0f}",
+            f"{r.get('forward_gflops', 0):.0f}",
+            f"{r.get('train_gflops', 0):.0f}",
             f"{100 * frac:.0f}%" if frac is not None else "-",
         )
     return table
@@ -279,8 +318,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args(argv)
     result = benchmark_ops(
-        args.backend, args.scan, threads=args.threads, repeats=args.repeats, warmup=args.warmup,
-        dtypes=tuple(args.dtypes.split(",")), ops=tuple(args.ops.split(",")), progress=True,
+        args.backend,
+        args.scan,
+        threads=args.threads,
+        repeats=args.repeats,
+        warmup=args.warmup,
+        dtypes=tuple(args.dtypes.split(",")),
+        ops=tuple(args.ops.split(",")),
+        progress=True,
     )
     if args.json:
         print(json.dumps(result, indent=2))

@@ -48,8 +48,10 @@ def _read_batch(scan: Path | None, device: torch.device, seed: int) -> tuple[Any
             az = rng.uniform(-np.pi, np.pi, 115_200)
             el = rng.uniform(-0.43, 0.05, az.size)
             r = rng.uniform(3, 60, az.size)
-            pts = np.stack([r * np.cos(el) * np.cos(az), r * np.cos(el) * np.sin(az), r * np.sin(el),
-                            rng.uniform(0, 1, az.size)], 1).astype(np.float32)
+            pts = np.stack(
+                [r * np.cos(el) * np.cos(az), r * np.cos(el) * np.sin(az), r * np.sin(el), rng.uniform(0, 1, az.size)],
+                1,
+            ).astype(np.float32)
             labels = rng.integers(0, 19, az.size)
             return collate([{"points": pts, "labels": labels}]).to(device), "synthetic"
     path = Path(scan)
@@ -230,8 +232,12 @@ def profile_model(
         "backend": be_name,
         "device": str(dev),
         "threads": threads,
-        "scan": {"source": scan_label, "points": int(batch.points.shape[0]), "voxels": int(voxels.coords.shape[0]),
-                 "voxel_size": options.get("voxel_size")},
+        "scan": {
+            "source": scan_label,
+            "points": int(batch.points.shape[0]),
+            "voxels": int(voxels.coords.shape[0]),
+            "voxel_size": options.get("voxel_size"),
+        },
         "parameters": parameters,
         "macs": int(sum(macs.values())),
         "gmacs": sum(macs.values()) / 1e9,

@@ -62,8 +62,7 @@ def bench_backend(
     if all_backends and names:
         raise UsageError("--all and --backend exclude each other", hint="drop one of them")
     if ops is not None:
-        _per_op(names, all_backends, ops, scan, voxel_size or 0.05, dtypes, threads, repeats, warmup, target,
-                as_json)
+        _per_op(names, all_backends, ops, scan, voxel_size or 0.05, dtypes, threads, repeats, warmup, target, as_json)
         return
     from lidarseg_cli.bench.models import benchmark_models, plot_models, render_models_table
     from lidarseg_cli.cli.output import stderr
@@ -75,8 +74,16 @@ def bench_backend(
 
     console = stderr()
     result = benchmark_models(
-        names or None, preset=model, scan=scan, voxel_size=voxel_size, threads=threads, repeats=repeats,
-        warmup=warmup, amp=amp, device=str(target), progress=lambda msg: console.print(f"[dim]{msg}[/]"),
+        names or None,
+        preset=model,
+        scan=scan,
+        voxel_size=voxel_size,
+        threads=threads,
+        repeats=repeats,
+        warmup=warmup,
+        amp=amp,
+        device=str(target),
+        progress=lambda msg: console.print(f"[dim]{msg}[/]"),
     )
     if plot is not None:
         plot_models(result, plot)
@@ -88,8 +95,17 @@ def bench_backend(
 
 
 def _per_op(
-    names: list[str], all_backends: bool, ops: str, scan: Path | None, voxel_size: float, dtypes: str,
-    threads: int, repeats: int, warmup: int, target: object, as_json: bool,
+    names: list[str],
+    all_backends: bool,
+    ops: str,
+    scan: Path | None,
+    voxel_size: float,
+    dtypes: str,
+    threads: int,
+    repeats: int,
+    warmup: int,
+    target: object,
+    as_json: bool,
 ) -> None:
     from lidarseg_cli.bench.ops import DEFAULT_SCAN, OPS, benchmark_ops, render_ops_table
     from lidarseg_cli.cli.output import stderr
@@ -111,9 +127,16 @@ def _per_op(
         stderr().print(f"[bold]bench-backend[/]: {name} on {scan}")
         runs.append(
             benchmark_ops(
-                name, scan, voxel_size=voxel_size, threads=threads, repeats=repeats, warmup=warmup,
-                dtypes=tuple(d.strip() for d in dtypes.split(",") if d.strip()), ops=wanted,
-                device=str(target), progress=True,
+                name,
+                scan,
+                voxel_size=voxel_size,
+                threads=threads,
+                repeats=repeats,
+                warmup=warmup,
+                dtypes=tuple(d.strip() for d in dtypes.split(",") if d.strip()),
+                ops=wanted,
+                device=str(target),
+                progress=True,
             )
         )
     if as_json:

@@ -23,6 +23,7 @@ __all__ = [
     "list_models",
 ]
 
+
 def get_family(name: str, registry: PluginRegistry | None = None) -> ModelFamily:
     """The family registered as ``name`` in ``lidarseg.models`` (built-in or plugin).
 

@@ -58,8 +58,13 @@ def _margins(kernel: Triple, stride: Triple) -> Triple:
 
 
 def dense_strided(
-    coords: torch.Tensor, feats: torch.Tensor, weight: torch.Tensor, kernel: Triple, stride: Triple,
-    padding: Triple, out_coords: torch.Tensor,
+    coords: torch.Tensor,
+    feats: torch.Tensor,
+    weight: torch.Tensor,
+    kernel: Triple,
+    stride: Triple,
+    padding: Triple,
+    out_coords: torch.Tensor,
 ) -> torch.Tensor:
     """``c = o*s - p + d``: shift inputs by ``p + m*s`` so outputs land at ``o + m`` (padding 0)."""
     m = _margins(kernel, stride)
@@ -72,8 +77,13 @@ def dense_strided(
 
 
 def dense_transposed(
-    coarse: torch.Tensor, feats: torch.Tensor, weight: torch.Tensor, kernel: Triple, stride: Triple,
-    padding: Triple, fine: torch.Tensor,
+    coarse: torch.Tensor,
+    feats: torch.Tensor,
+    weight: torch.Tensor,
+    kernel: Triple,
+    stride: Triple,
+    padding: Triple,
+    fine: torch.Tensor,
 ) -> torch.Tensor:
     """Adjoint of :func:`dense_strided`: coarse ``o + m`` → fine ``c + p + m*s`` (padding 0)."""
     m = _margins(kernel, stride)

@@ -127,21 +127,26 @@ def test_unet_chain_restores_every_level_and_reuses_maps():
 
 @pytest.mark.parametrize(
     ("kernel", "stride", "padding", "transposed"),
-    [((3, 3, 3), (1, 1, 1), (0, 0, 0), False), ((3, 3, 3), (2, 2, 1), (1, 1, 1), False),
-     ((2, 2, 2), (2, 2, 2), (0, 0, 0), True)],
+    [
+        ((3, 3, 3), (1, 1, 1), (0, 0, 0), False),
+        ((3, 3, 3), (2, 2, 1), (1, 1, 1), False),
+        ((2, 2, 2), (2, 2, 2), (0, 0, 0), True),
+    ],
 )
 def test_gradcheck_tiny(kernel, stride, padding, transposed):
     be, coords, feats = make_input(n=40, extent=4, cin=2, seed=11)
     x = be.sparse_tensor(coords, feats)
     if transposed:
-        x = be.conv3d(x, rand_weight(kernel, 2, 2), None, kernel_size=kernel, stride=stride, padding=padding,
-                      transposed=False)
+        x = be.conv3d(
+            x, rand_weight(kernel, 2, 2), None, kernel_size=kernel, stride=stride, padding=padding, transposed=False
+        )
     w = rand_weight(kernel, 2, 3).requires_grad_()
     f = x.feats.detach().clone().requires_grad_()
 
     def fn(feats: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
-        return be.conv3d(x.replace(feats), weight, None, kernel_size=kernel, stride=stride, padding=padding,
-                         transposed=transposed).feats
+        return be.conv3d(
+            x.replace(feats), weight, None, kernel_size=kernel, stride=stride, padding=padding, transposed=transposed
+        ).feats
 
     assert torch.autograd.gradcheck(fn, (f, w))
 
@@ -175,8 +180,9 @@ def test_low_precision_dtypes_and_autocast(dtype):
     ws = w.clone().requires_grad_()
     with torch.autocast("cpu", dtype=dtype):
         out = be.conv3d(be.sparse_tensor(coords, fs), ws, None, **kw)
-        down = be.conv3d(out, w[:8].contiguous(), None, kernel_size=(2, 2, 2), stride=(2, 2, 2),
-                         padding=(0, 0, 0), transposed=False)
+        down = be.conv3d(
+            out, w[:8].contiguous(), None, kernel_size=(2, 2, 2), stride=(2, 2, 2), padding=(0, 0, 0), transposed=False
+        )
     assert out.feats.dtype == dtype and down.feats.dtype == dtype
     assert _rel(out.feats, ref) < 1e-2
     out.feats.float().square().sum().backward()

@@ -24,7 +24,9 @@ SCAN = DATA / "semantickitti" / "sequences" / "00" / "velodyne" / "000000.bin"
 
 coords_strategy = st.lists(
     st.tuples(st.integers(0, 1), st.integers(-4, 4), st.integers(-4, 4), st.integers(-4, 4)),
-    min_size=1, max_size=60, unique=True,
+    min_size=1,
+    max_size=60,
+    unique=True,
 )
 odd = st.sampled_from([1, 3, 5])
 
@@ -32,8 +34,8 @@ odd = st.sampled_from([1, 3, 5])
 def pairs_of(km) -> set[tuple[int, int, int]]:
     out = set()
     for k, start, count in km.segments:
-        ins = km.in_idx[start:start + count].tolist()
-        outs = km.out_idx[start:start + count].tolist()
+        ins = km.in_idx[start : start + count].tolist()
+        outs = km.out_idx[start : start + count].tolist()
         assert len(set(ins)) == count and len(set(outs)) == count  # unique within a segment
         out.update((k, i, o) for i, o in zip(ins, outs, strict=True))
     if km.centre is not None:
@@ -59,8 +61,12 @@ def test_submanifold_map_finds_exactly_the_true_neighbours(rows, k0, k1, k2):
 
 
 @settings(max_examples=60, deadline=None)
-@given(coords_strategy, st.tuples(st.integers(1, 3), st.integers(1, 3), st.integers(1, 3)),
-       st.tuples(st.integers(1, 3), st.integers(1, 3), st.integers(1, 3)), st.integers(0, 1))
+@given(
+    coords_strategy,
+    st.tuples(st.integers(1, 3), st.integers(1, 3), st.integers(1, 3)),
+    st.tuples(st.integers(1, 3), st.integers(1, 3), st.integers(1, 3)),
+    st.integers(0, 1),
+)
 def test_strided_map_pairs_satisfy_c_eq_o_s_minus_p_plus_d(rows, kernel, stride, pad):
     padding = tuple(min(pad, k - 1) for k in kernel)
     coords = torch.tensor(rows, dtype=torch.int32)
@@ -116,12 +122,20 @@ def test_unsupported_requests_raise_backend_error():
     with pytest.raises(BackendError, match="dtype"):
         backend.conv3d(x, torch.zeros(27, 3, 3, dtype=torch.float64), None, kernel_size=(3, 3, 3), **kw)
     with pytest.raises(BackendError, match="cannot undo"):
-        backend.conv3d(x, torch.zeros(8, 3, 3), None, kernel_size=(2, 2, 2), stride=(2, 2, 2),
-                       padding=(0, 0, 0), transposed=True)
+        backend.conv3d(
+            x, torch.zeros(8, 3, 3), None, kernel_size=(2, 2, 2), stride=(2, 2, 2), padding=(0, 0, 0), transposed=True
+        )
     coarse = backend.sparse_tensor(coords, torch.zeros(2, 3), stride=(2, 2, 2))
     with pytest.raises(BackendError, match="finer coordinates"):
-        backend.conv3d(coarse, torch.zeros(8, 3, 3), None, kernel_size=(2, 2, 2), stride=(2, 2, 2),
-                       padding=(0, 0, 0), transposed=True)
+        backend.conv3d(
+            coarse,
+            torch.zeros(8, 3, 3),
+            None,
+            kernel_size=(2, 2, 2),
+            stride=(2, 2, 2),
+            padding=(0, 0, 0),
+            transposed=True,
+        )
 
 
 def test_nn_layers_run_on_the_native_backend():

@@ -30,8 +30,23 @@ def tiny_scan(tmp_path_factory: pytest.TempPathFactory) -> Path:
 def test_bench_backend_all_json_and_plot(tiny_scan: Path, tmp_path: Path) -> None:
     png = tmp_path / "bench.png"
     proc = run_cli(
-        "bench-backend", "--all", "--model", "minkunet-18-w16", "--scan", str(tiny_scan), "--voxel-size", "0.3",
-        "--repeats", "2", "--warmup", "1", "--amp", "--json", "--plot", str(png), timeout=600,
+        "bench-backend",
+        "--all",
+        "--model",
+        "minkunet-18-w16",
+        "--scan",
+        str(tiny_scan),
+        "--voxel-size",
+        "0.3",
+        "--repeats",
+        "2",
+        "--warmup",
+        "1",
+        "--amp",
+        "--json",
+        "--plot",
+        str(png),
+        timeout=600,
     )
     assert proc.returncode == 0, proc.stderr[-3000:]
     doc = json.loads(proc.stdout)
@@ -64,14 +79,40 @@ def test_bench_backend_all_json_and_plot(tiny_scan: Path, tmp_path: Path) -> Non
 
 def test_bench_backend_table_and_ops_mode(tiny_scan: Path) -> None:
     proc = run_cli(
-        "bench-backend", "--backend", "native", "--model", "minkunet-18-w16", "--scan", str(tiny_scan),
-        "--voxel-size", "0.4", "--repeats", "1", "--warmup", "0", timeout=300, env={"COLUMNS": "200"},
+        "bench-backend",
+        "--backend",
+        "native",
+        "--model",
+        "minkunet-18-w16",
+        "--scan",
+        str(tiny_scan),
+        "--voxel-size",
+        "0.4",
+        "--repeats",
+        "1",
+        "--warmup",
+        "0",
+        timeout=300,
+        env={"COLUMNS": "200"},
     )
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert "native" in proc.stdout and "train it/s" in proc.stdout
     ops = run_cli(
-        "bench-backend", "--ops", "subm_k3", "--dtypes", "float32", "--scan", str(tiny_scan), "--voxel-size", "0.3",
-        "--repeats", "1", "--warmup", "0", "--json", timeout=300,
+        "bench-backend",
+        "--ops",
+        "subm_k3",
+        "--dtypes",
+        "float32",
+        "--scan",
+        str(tiny_scan),
+        "--voxel-size",
+        "0.3",
+        "--repeats",
+        "1",
+        "--warmup",
+        "0",
+        "--json",
+        timeout=300,
     )
     assert ops.returncode == 0, ops.stderr[-3000:]
     assert json.loads(ops.stdout)["schema"] == "lidarseg.bench-ops/1"

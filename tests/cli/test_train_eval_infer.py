@@ -160,8 +160,14 @@ def test_infer_formats_submission_render_and_refusals(
 
 def test_tta_through_eval_and_infer(trained: dict, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     ckpt = str(trained["work"] / "best.pt")
-    views = ["--set", 'eval.tta_flips=["none", "x"]', "--set", "eval.tta_rotations=[0.0, 0.5]", "--set",
-             "eval.tta_scales=[1.0]"]
+    views = [
+        "--set",
+        'eval.tta_flips=["none", "x"]',
+        "--set",
+        "eval.tta_rotations=[0.0, 0.5]",
+        "--set",
+        "eval.tta_scales=[1.0]",
+    ]
     plain = run_json(capsys, ["eval", "-c", ckpt, "--device", "cpu"])
     ev = run_json(capsys, ["eval", "-c", ckpt, "--device", "cpu", "--tta", *views])
     assert ev["protocol"]["tta"] is True and ev["protocol"]["tta_views"] == 4

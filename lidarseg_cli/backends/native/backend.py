@@ -44,9 +44,7 @@ class NativeBackend(PointOpsMixin):
         return Capabilities(devices=devices, dtypes=DTYPES, ops=OPS)
 
     # -- tensors -------------------------------------------------------------------------------
-    def sparse_tensor(
-        self, coords: torch.Tensor, feats: torch.Tensor, stride: Triple = (1, 1, 1)
-    ) -> SparseTensor:
+    def sparse_tensor(self, coords: torch.Tensor, feats: torch.Tensor, stride: Triple = (1, 1, 1)) -> SparseTensor:
         if coords.ndim != 2 or coords.shape[1] != 4 or coords.is_floating_point():
             raise BackendError(
                 f"sparse coordinates must be an integer tensor [N, 4] (batch, i, j, k), got "

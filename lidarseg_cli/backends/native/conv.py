@@ -52,8 +52,12 @@ class Workspace:
         """Whether slot ``slot`` still holds ``src[km.in_idx]`` exactly as tagged."""
         t = self._tags.get((slot, like.dtype, like.device))
         return (
-            t is not None and t[0] is km and t[2] == src.data_ptr() and t[3] == src._version
-            and t[4] == src.shape and t[1].dtype == src.dtype
+            t is not None
+            and t[0] is km
+            and t[2] == src.data_ptr()
+            and t[3] == src._version
+            and t[4] == src.shape
+            and t[1].dtype == src.dtype
         )
 
     def clear(self) -> None:
@@ -174,7 +178,12 @@ class SparseConvFunction(torch.autograd.Function):
         need_x, need_w = ctx.needs_input_grad[0], ctx.needs_input_grad[1]
         with torch.autocast(grad.device.type, enabled=False):
             dx, dw = conv_backward(
-                grad.to(feats.dtype), feats.contiguous(), weight.contiguous(), ctx.km, ctx.deterministic,
-                need_x, need_w,
+                grad.to(feats.dtype),
+                feats.contiguous(),
+                weight.contiguous(),
+                ctx.km,
+                ctx.deterministic,
+                need_x,
+                need_w,
             )
         return dx, dw, None, None

@@ -161,6 +161,4 @@ def build_strided(coords: torch.Tensor, kernel: Triple, stride: Triple, padding:
         if count:
             segments.append((k, start, count))
         start += count
-    return KernelMap(
-        in_idx, out_idx, tuple(segments), None, n, int(out_keys.numel()), coords, out_coords, out_keys
-    )
+    return KernelMap(in_idx, out_idx, tuple(segments), None, n, int(out_keys.numel()), coords, out_coords, out_keys)

@@ -318,8 +318,17 @@ class SpconvBackend(PointOpsMixin):
         batch = int(coords[:, 0].max()) + 1
         with single_threaded(lib.openmp):
             _, pairs, counts = lib.ops.get_indice_pairs(
-                local, batch, shape, lib.algo, list(kernel), [1, 1, 1], [k // 2 for k in kernel],
-                [1, 1, 1], [0, 0, 0], True, False,
+                local,
+                batch,
+                shape,
+                lib.algo,
+                list(kernel),
+                [1, 1, 1],
+                [k // 2 for k in kernel],
+                [1, 1, 1],
+                [0, 0, 0],
+                True,
+                False,
             )
         return Plan(pairs, tuple(int(c) for c in counts.tolist()), True, n, n, coords, coords)
 
@@ -340,8 +349,17 @@ class SpconvBackend(PointOpsMixin):
         batch = int(coords[:, 0].max()) + 1
         with single_threaded(lib.openmp):
             out_ids, pairs, counts = lib.ops.get_indice_pairs(
-                local, batch, shape, lib.algo, list(kernel), list(stride), list(padding),
-                [1, 1, 1], [0, 0, 0], False, False,
+                local,
+                batch,
+                shape,
+                lib.algo,
+                list(kernel),
+                list(stride),
+                list(padding),
+                [1, 1, 1],
+                [0, 0, 0],
+                False,
+                False,
             )
         out = out_ids.to(torch.int32).clone()
         back = [t // s for t, s in zip(shift, stride, strict=True)]
