@@ -119,7 +119,8 @@ def evaluate(
         table.add_row(name, _pct(value))
     table.add_section()
     table.add_row(f"mIoU ({labels.convention})", _pct(metrics.miou))
-    table.add_row("mIoU (present classes)", _pct(metrics.miou_present))
+    if labels.convention != "present":  # otherwise the row above is this number already
+        table.add_row("mIoU (present classes)", _pct(metrics.miou_present))
     table.add_row("mAcc", _pct(metrics.macc))
     table.add_row("aAcc", _pct(metrics.aacc))
     stdout().print(table)
