@@ -203,12 +203,6 @@ def halo_cells(model: nn.Module, overlap_m: float | None) -> int:
     return math.ceil(radius / TILE_CELL)
 
 
-def _backend(model: nn.Module) -> object:
-    from lidarseg_cli.models.minkunet import _default_backend
-
-    return model.backend if model.backend is not None else _default_backend()
-
-
 def _cells(voxels: Voxelization) -> torch.Tensor:
     """The x-y tile cell ``[V, 2]`` of every voxel."""
     return torch.div(voxels.coords[:, 1:3].long(), TILE_CELL, rounding_mode="floor")
@@ -288,23 +282,7 @@ def _cylinder3d_voxel_pred(
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """``(cell predictions [V], point→cell inverse [N])`` with the point encoder in chunks."""
     voxels, feats = model.voxelize(scan)
-    encoder = model.encoder
-    n = int(feats.shape[0])
-    step = n if max_points is None else max(1, int(max_points))
-    pooled: torch.Tensor | None = None
-    for start in range(0, max(n, 1), step):
-        part = encoder.mlp(feats[start : start + step])
-        index = voxels.inverse[start : start + step]
-        if pooled is None:
-            pooled = part.new_full((voxels.num_voxels, part.shape[1]), float("-inf"))
-        pooled.scatter_reduce_(0, index[:, None].expand_as(part), part, reduce="amax", include_self=True)
-        del part
-    assert pooled is not None
-    pooled = torch.where(torch.isneginf(pooled), torch.zeros_like(pooled), pooled)  # cells without points
-    cell_feats = encoder.compress(pooled)
-    del pooled
-    x = _backend(model).sparse_tensor(voxels.coords, cell_feats)  # type: ignore[attr-defined]
-    return model.backbone(x).feats.argmax(dim=1), voxels.inverse
+    return model.forward_voxels(feats, voxels, max_points=max_points).argmax(dim=1), voxels.inverse
 
 
 def chunked_predict(

@@ -82,9 +82,29 @@ class PointFeatureEncoder(nn.Module):
         self.compress = nn.Sequential(nn.Linear(pooled_channels, out_channels), nn.ReLU(inplace=True))
         self.out_channels = out_channels
 
-    def forward(self, feats: torch.Tensor, cell: torch.Tensor, num_cells: int) -> torch.Tensor:
-        """Point features ``[N, in]`` and their cell ``[N]`` → cell features ``[num_cells, out]``."""
-        return self.compress(scatter_max(self.mlp(feats), cell, num_cells))
+    def forward(
+        self, feats: torch.Tensor, cell: torch.Tensor, num_cells: int, *, chunk: int | None = None
+    ) -> torch.Tensor:
+        """Point features ``[N, in]`` and their cell ``[N]`` → cell features ``[num_cells, out]``.
+
+        ``chunk`` (eval mode) runs the per-point MLP ``chunk`` points at a time and accumulates the
+        max-pool across chunks: the same cell features with ``chunk × pooled`` instead of ``N ×
+        pooled`` activations, for huge scans. Ignored in training, where BatchNorm's batch
+        statistics would differ per chunk.
+        """
+        n = int(feats.shape[0])
+        if chunk is None or chunk >= n or self.training:
+            return self.compress(scatter_max(self.mlp(feats), cell, num_cells))
+        pooled: torch.Tensor | None = None
+        for start in range(0, n, chunk):
+            part = self.mlp(feats[start : start + chunk])
+            if pooled is None:
+                pooled = part.new_full((num_cells, part.shape[1]), float("-inf"))
+            index = cell[start : start + chunk, None].expand_as(part)
+            pooled.scatter_reduce_(0, index, part, reduce="amax", include_self=True)
+            del part  # free this chunk's activations before the next one is computed
+        assert pooled is not None
+        return self.compress(torch.where(torch.isneginf(pooled), torch.zeros_like(pooled), pooled))  # empty: 0
 
 
 # --------------------------------------------------------------------------------------------------
@@ -274,12 +294,21 @@ class Cylinder3D(nn.Module):
         return voxels, polar_point_features(batch.points, assignment)
 
     def forward_voxels(
-        self, point_feats: torch.Tensor, voxels: Voxelization, backend: SparseBackend | None = None
+        self,
+        point_feats: torch.Tensor,
+        voxels: Voxelization,
+        backend: SparseBackend | None = None,
+        *,
+        max_points: int | None = None,
     ) -> torch.Tensor:
-        """Voxel logits ``[V, num_classes]`` from the points' 9-d features and their cells."""
+        """Voxel logits ``[V, num_classes]`` from the points' 9-d features and their cells.
+
+        ``max_points`` bounds the point encoder's activations in eval mode (see
+        :meth:`PointFeatureEncoder.forward`); the logits are the same.
+        """
         if backend is None:
             backend = self.backend if self.backend is not None else _default_backend()
-        feats = self.encoder(point_feats, voxels.inverse, voxels.num_voxels)
+        feats = self.encoder(point_feats, voxels.inverse, voxels.num_voxels, chunk=max_points)
         return self.backbone(backend.sparse_tensor(voxels.coords, feats)).feats
 
     def forward(self, batch: PointBatch, backend: SparseBackend | None = None) -> torch.Tensor:
