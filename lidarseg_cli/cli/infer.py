@@ -133,7 +133,7 @@ def infer(
     from lidarseg_cli.io.sensors import parse_sensor
 
     spec = parse_sensor(sensor) if sensor is not None else None
-    common = {"overrides": list(overrides or []), "backend": backend, "device": device, "amp": amp, "tta": tta}
+    run = _Run(checkpoint, list(overrides or []), backend, device, amp, tta)
     if submission == "nuscenes":
         from lidarseg_cli.datasets.submissions import EVAL_SETS
 
@@ -147,13 +147,31 @@ def infer(
         if eval_set not in EVAL_SETS:
             raise UsageError(f"unknown nuScenes eval set {eval_set!r}", hint=f"use one of: {', '.join(EVAL_SETS)}")
         _nuscenes_submission(
-            checkpoint, out or Path("predictions"), eval_set, root, version, use_external, spec, render, as_json,
-            **common,
-        )  # fmt: skip
+            run, out or Path("predictions"), eval_set, root, version, use_external, spec, render, as_json
+        )
         return
     if not inputs:
         raise UsageError("no scans to predict", hint="pass scan or point-cloud files, or sequence folders")
-    _predict_files(checkpoint, list(inputs), out, fmt, submission, spec, render, as_json, **common)
+    _predict_files(run, list(inputs), out, fmt, submission, spec, render, as_json)
+
+
+@dataclasses.dataclass(frozen=True)
+class _Run:
+    """The options every way of predicting shares: which checkpoint, and how to run it."""
+
+    checkpoint: Path
+    overrides: list[str]
+    backend: str | None
+    device: str
+    amp: bool
+    tta: bool
+
+    def restore(self) -> Restored:
+        from lidarseg_cli.engine.restore import restore
+
+        return restore(
+            self.checkpoint, overrides=self.overrides, backend=self.backend, device=self.device, amp=self.amp
+        )
 
 
 # --------------------------------------------------------------------------------------------------
@@ -161,7 +179,7 @@ def infer(
 
 
 def _predict_files(
-    checkpoint: Path,
+    run: _Run,
     inputs: list[Path],
     out: Path | None,
     fmt: str,
@@ -169,12 +187,6 @@ def _predict_files(
     spec: SensorSpec | None,
     render: Path | None,
     as_json: bool,
-    *,
-    overrides: list[str],
-    backend: str | None,
-    device: str,
-    amp: bool,
-    tta: bool,
 ) -> None:
     from lidarseg_cli.datasets.base import ScanRef, read_kitti_scan
     from lidarseg_cli.engine.predictions import (
@@ -199,7 +211,7 @@ def _predict_files(
     clouds = _check_clouds(scans)
 
     log = stderr()
-    restored = _restore(checkpoint, overrides, backend, device, amp)
+    restored = run.restore()
     if restored.config.dataset.root:
         _refuse_outputs(scans, targets, out, render, [Path(restored.config.dataset.root)], [])
     labels = restored.labels
@@ -209,7 +221,7 @@ def _predict_files(
         raise UsageError(f"data set {labels.name!r} has no colour palette to render with")
     restored, sensor_info = _apply_sensor(restored, spec, log)
 
-    tta_cfg = restored.config.eval if tta else None
+    tta_cfg = restored.config.eval if run.tta else None
     tta_stats: dict[str, Any] = {}
     outputs: list[dict[str, Any]] = []
     label_files: list[tuple[str, str, Path]] = []
@@ -223,7 +235,7 @@ def _predict_files(
             entry.update(intensity_field=cloud.intensity_field, intensity_scale=cloud.intensity_scale)
         else:
             points = read_kitti_scan(ScanRef(scan.scan_id, scan.path, None)).points
-        pred = _predict(restored, points, scan.scan_id, str(scan.path), amp, tta_cfg, tta_stats)
+        pred = _predict(restored, points, scan.scan_id, str(scan.path), run.amp, tta_cfg, tta_stats)
         data = encode_labels(pred, fmt, labels.train_to_raw or (), labels.num_classes, labels.ignore_index)
         write_atomic(target, data)
         if fmt == "label" and scan.sequence is not None:
@@ -309,7 +321,7 @@ def _check_clouds(scans: list[ScanInput]) -> dict[int, PointCloud]:
 
 
 def _nuscenes_submission(
-    checkpoint: Path,
+    run: _Run,
     out: Path,
     eval_set: str,
     root: Path | None,
@@ -318,12 +330,6 @@ def _nuscenes_submission(
     spec: SensorSpec | None,
     render: Path | None,
     as_json: bool,
-    *,
-    overrides: list[str],
-    backend: str | None,
-    device: str,
-    amp: bool,
-    tta: bool,
 ) -> None:
     from lidarseg_cli.config.schema import DatasetConfig
     from lidarseg_cli.datasets import nuscenes
@@ -336,7 +342,7 @@ def _nuscenes_submission(
         if render is not None:
             refuse_inside(render, [root], what="--render")
     log = stderr()
-    restored = _restore(checkpoint, overrides, backend, device, amp)
+    restored = run.restore()
     labels = restored.labels
     if labels.name != nuscenes.INFO.name or labels.num_classes != len(nuscenes.CLASS_NAMES):
         raise UsageError(
@@ -365,7 +371,7 @@ def _nuscenes_submission(
         f"({cfg.version} at {dataroot}) → {out}",
         highlight=False,
     )
-    tta_cfg = config.eval if tta else None
+    tta_cfg = config.eval if run.tta else None
     tta_stats: dict[str, Any] = {}
     outputs: list[dict[str, Any]] = []
     total_points = 0
@@ -373,7 +379,7 @@ def _nuscenes_submission(
     for i, ref in enumerate(refs):
         token = nuscenes.sample_data_token(ref.scan_id)
         points = nuscenes.read_nuscenes_scan(ScanRef(ref.scan_id, ref.points, None)).points
-        pred = _predict(restored, points, ref.scan_id, str(ref.points), amp, tta_cfg, tta_stats)
+        pred = _predict(restored, points, ref.scan_id, str(ref.points), run.amp, tta_cfg, tta_stats)
         target = writer.add(token, pred)
         if render is not None:
             render_bev(points, pred, labels.palette or (), render / f"{token}.png")
@@ -412,12 +418,6 @@ def _nuscenes_submission(
 
 # --------------------------------------------------------------------------------------------------
 # shared steps
-
-
-def _restore(checkpoint: Path, overrides: list[str], backend: str | None, device: str, amp: bool) -> Restored:
-    from lidarseg_cli.engine.restore import restore
-
-    return restore(checkpoint, overrides=overrides, backend=backend, device=device, amp=amp)
 
 
 def _apply_sensor(restored: Restored, spec: SensorSpec | None, log: Console) -> tuple[Restored, dict[str, Any] | None]:
