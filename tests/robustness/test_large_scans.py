@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -73,6 +74,25 @@ def relative_error(a: torch.Tensor, b: torch.Tensor) -> float:
     return float(((a - b).abs() / scale).max())
 
 
+def assert_tiles_reproduce(
+    tiles: Callable[[float | None], Iterator[tuple[torch.Tensor, torch.Tensor]]],
+    reference: torch.Tensor,
+    passes: list[int],
+    cap: int,
+) -> None:
+    """``tiles(overlap)`` (ids, logits) pieces: the receptive-field overlap gives ``reference`` exactly,
+    a 4 m overlap does not; every run made several passes of at most ``cap`` voxels."""
+    for overlap, close in ((None, True), (4.0, False)):
+        tiled = torch.full_like(reference, float("nan"))
+        for index, logits in tiles(overlap):
+            tiled[index] = logits
+        assert len(passes) >= 2 and max(passes) <= cap
+        error = relative_error(tiled, reference)
+        # exact: every voxel's receptive field is in its pass; a quarter of it: border voxels miss inputs
+        assert error < 1e-6 if close else error > 1e-3, (overlap, error)
+        passes.clear()
+
+
 def test_tile_plan_covers_every_voxel_once_within_the_cap() -> None:
     rng = np.random.default_rng(0)
     cells = np.concatenate([rng.integers(0, 40, (20_000, 2)), rng.normal(20, 3, (20_000, 2)).clip(0, 39).astype(int)])
@@ -103,15 +123,8 @@ def test_exact_tiles_reproduce_the_one_pass_minkunet_logits() -> None:
         reference = model.forward_voxels(batch.points, voxels)
         cap = int(voxels.num_voxels * 0.9)
         passes = windows_seen(model, "forward_voxels")
-        for overlap, close in ((None, True), (4.0, False)):
-            tiled = torch.full_like(reference, float("nan"))
-            for index, logits in minkunet_tiles(model, voxels, batch.points, cap, overlap):
-                tiled[index] = logits
-            assert len(passes) >= 2 and max(passes) <= cap < voxels.num_voxels
-            error = relative_error(tiled, reference)
-            # exact: every voxel's receptive field is in its pass; a quarter of it: border voxels miss inputs
-            assert error < 1e-6 if close else error > 1e-3, (overlap, error)
-            passes.clear()
+        assert_tiles_reproduce(lambda o: minkunet_tiles(model, voxels, batch.points, cap, o), reference, passes, cap)
+        assert cap < voxels.num_voxels
 
 
 @needs_kitti
@@ -124,14 +137,7 @@ def test_exact_tiles_reproduce_the_one_pass_spvcnn_logits() -> None:
         reference = model.forward_points(batch.points, batch.batch_index, voxels)
         cap = int(voxels.num_voxels * 0.9)
         passes = windows_seen(model, "forward_points")
-        for overlap, close in ((None, True), (4.0, False)):
-            tiled = torch.full_like(reference, float("nan"))
-            for index, logits in spvcnn_tiles(model, voxels, batch.points, cap, overlap):
-                tiled[index] = logits
-            assert len(passes) >= 2 and max(passes) <= cap
-            error = relative_error(tiled, reference)
-            assert error < 1e-6 if close else error > 1e-3, (overlap, error)
-            passes.clear()
+        assert_tiles_reproduce(lambda o: spvcnn_tiles(model, voxels, batch.points, cap, o), reference, passes, cap)
 
 
 @needs_kitti
