@@ -28,7 +28,7 @@ from lidarseg_cli.backends.points import Voxelization, voxelize
 from lidarseg_cli.data.batch import IGNORE_INDEX, PointBatch
 from lidarseg_cli.errors import ConfigError, DataError
 from lidarseg_cli.models.api import ModelFamily
-from lidarseg_cli.models.losses import lovasz_softmax
+from lidarseg_cli.models.losses import cross_entropy, lovasz_softmax
 
 __all__ = [
     "BasicBlock",
@@ -384,9 +384,7 @@ class MinkUNet(nn.Module):
         Lovász-softmax loss, which optimises IoU directly and helps rare classes in short schedules.
         """
         labels = labels.long()
-        if not bool((labels != IGNORE_INDEX).any()):
-            return logits.sum() * 0.0
-        loss = F.cross_entropy(logits, labels, ignore_index=IGNORE_INDEX)
+        loss = cross_entropy(logits, labels, ignore_index=IGNORE_INDEX)
         if self.lovasz_weight:
             probs = torch.softmax(logits.float(), dim=1)
             loss = loss + self.lovasz_weight * lovasz_softmax(probs, labels, ignore_index=IGNORE_INDEX)
