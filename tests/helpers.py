@@ -1,5 +1,5 @@
-"""Shared test helpers: paths to the shared real data, a subprocess runner for the CLI, fake plugin
-distributions, and the parity checks of sparse-backend adapters against the native backend."""
+"""Shared test helpers: paths to the real test data in ``tests/data``, a subprocess runner for the
+CLI, fake plugin distributions, and the parity checks of sparse-backend adapters against native."""
 
 from __future__ import annotations
 
@@ -14,9 +14,31 @@ from typing import Any
 import torch
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
-SHARED_DATA = (REPO_ROOT / ".." / "shared" / "data").resolve()
-SEMANTICKITTI_ROOT = SHARED_DATA / "semantickitti"
-NUSCENES_SAMPLE = SHARED_DATA / "nuscenes-sample"
+TEST_DATA = REPO_ROOT / "tests" / "data"
+"""The real samples kept in the repository (see ``tests/data/README.md`` for their licences)."""
+SEMANTICKITTI_ROOT = TEST_DATA / "semantickitti"
+"""SemanticKITTI root holding sequence 00, scans 000000-000002 with their labels."""
+KITTI_SEQ = SEMANTICKITTI_ROOT / "sequences" / "00"
+NUSCENES_SAMPLE = TEST_DATA / "nuscenes-sample"
+"""One nuScenes LIDAR_TOP scan (40 points) and its lidarseg labels."""
+
+
+def require_test_data(path: Path) -> Path:
+    """``path`` if it exists; otherwise the test fails (never skips) and names what is missing.
+
+    The samples are part of the repository, so their absence is a broken checkout, not an
+    optional dependency.
+    """
+    import pytest
+
+    if not path.exists():
+        pytest.fail(f"test data {path} is missing: it belongs to the repository (tests/data); restore it with git")
+    return path
+
+
+def kitti_scan(index: int) -> Path:
+    """``velodyne/NNNNNN.bin`` of the real SemanticKITTI sample (fails the test when missing)."""
+    return require_test_data(KITTI_SEQ / "velodyne" / f"{index:06d}.bin")
 
 
 def run_cli(

@@ -11,16 +11,13 @@ from collections.abc import Iterator
 import numpy as np
 import pytest
 import torch
-
-from lidarseg_cli.bench.ops import DEFAULT_SCAN
+from helpers import kitti_scan
 
 
 @pytest.fixture(scope="module")
 def points() -> torch.Tensor:
-    """SemanticKITTI 00/000000 (``../shared/data/semantickitti``); skips the test when it is absent."""
-    if not DEFAULT_SCAN.exists():
-        pytest.skip(f"real scan {DEFAULT_SCAN} not present")
-    return torch.from_numpy(np.fromfile(DEFAULT_SCAN, dtype=np.float32).reshape(-1, 4))
+    """SemanticKITTI 00/000000, the real scan of ``tests/data``."""
+    return torch.from_numpy(np.fromfile(kitti_scan(0), dtype=np.float32).reshape(-1, 4))
 
 
 @pytest.fixture(autouse=True)

@@ -2,15 +2,14 @@
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
+from helpers import KITTI_SEQ, SEMANTICKITTI_ROOT
 
 from lidarseg_cli.augmentations.base import Scan
 from lidarseg_cli.datasets.semantickitti import INFO
 
-KITTI = Path(__file__).resolve().parents[2] / ".." / "shared" / "data" / "semantickitti"
-SEQ = KITTI / "sequences" / "00"
+KITTI = SEMANTICKITTI_ROOT
+SEQ = KITTI_SEQ
 TAG = float(1 << 22)
 """Id column of a tagged scan: ``source * TAG + point index`` (exact in float32)."""
 

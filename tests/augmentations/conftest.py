@@ -12,7 +12,8 @@ import sys
 from collections.abc import Iterator
 
 import pytest
-from aughelpers import KITTI, SEQ, load_scan
+from aughelpers import SEQ, load_scan
+from helpers import require_test_data
 
 from lidarseg_cli.augmentations import BUILTIN_AUGMENTATIONS
 from lidarseg_cli.augmentations.base import Scan
@@ -46,7 +47,6 @@ def builtin_augmentations(tmp_path_factory: pytest.TempPathFactory) -> Iterator[
 
 @pytest.fixture(scope="session")
 def scans() -> list[Scan]:
-    """The three shared SemanticKITTI scans (points float32 [N, 4], train-id labels, instance ids)."""
-    if not (SEQ / "velodyne" / "000002.bin").is_file():
-        pytest.skip(f"shared SemanticKITTI sample not found at {KITTI}")
+    """The three real SemanticKITTI scans (points float32 [N, 4], train-id labels, instance ids)."""
+    require_test_data(SEQ / "velodyne" / "000002.bin")
     return [load_scan(i) for i in range(3)]

@@ -4,11 +4,11 @@ from __future__ import annotations
 
 import itertools
 import math
-from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
+from helpers import KITTI_SEQ, require_test_data
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -19,8 +19,7 @@ from lidarseg_cli.backends.points import devoxelize, devoxelize_trilinear, pack_
 from lidarseg_cli.errors import BackendError, ExitCode
 
 torch.set_num_threads(2)
-DATA = Path(__file__).resolve().parents[2] / ".." / "shared" / "data"
-SCAN = DATA / "semantickitti" / "sequences" / "00" / "velodyne" / "000000.bin"
+SCAN = KITTI_SEQ / "velodyne" / "000000.bin"
 
 coords_strategy = st.lists(
     st.tuples(st.integers(0, 1), st.integers(-4, 4), st.integers(-4, 4), st.integers(-4, 4)),
@@ -194,8 +193,8 @@ def test_trilinear_devoxelize_against_hand_computation():
     torch.testing.assert_close(f.grad[:, 0], torch.tensor([w000, w100, w010, w111], dtype=torch.float64) / total)
 
 
-@pytest.mark.skipif(not SCAN.exists(), reason="real SemanticKITTI scan not available")
 def test_real_scan_voxelize_maps_and_bf16_conv():
+    require_test_data(SCAN)
     pts = torch.from_numpy(np.fromfile(SCAN, dtype=np.float32).reshape(-1, 4))
     vox = backend.voxelize(pts, 0.05)
     assert 80_000 < vox.num_voxels < 110_000 and int(vox.coords[:, 1:].min()) == 0

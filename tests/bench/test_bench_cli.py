@@ -8,22 +8,15 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from helpers import run_cli
-
-from lidarseg_cli.bench.ops import DEFAULT_SCAN
+from helpers import kitti_scan, run_cli
 
 
 @pytest.fixture(scope="module")
 def tiny_scan(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """A small real-scan crop (points within 15 m), or a synthetic cloud without the shared data."""
+    """A small crop of the real scan (points within 15 m, every fourth)."""
     path = tmp_path_factory.mktemp("scan") / "tiny.bin"
-    if DEFAULT_SCAN.exists():
-        pts = np.fromfile(DEFAULT_SCAN, dtype=np.float32).reshape(-1, 4)
-        pts = pts[np.linalg.norm(pts[:, :2], axis=1) < 15][::4]
-    else:
-        rng = np.random.default_rng(0)
-        pts = np.concatenate([rng.uniform(-15, 15, (6000, 3)), rng.uniform(0, 1, (6000, 1))], 1).astype(np.float32)
-    pts.astype(np.float32).tofile(path)
+    pts = np.fromfile(kitti_scan(0), dtype=np.float32).reshape(-1, 4)
+    pts[np.linalg.norm(pts[:, :2], axis=1) < 15][::4].tofile(path)
     return path
 
 

@@ -1,6 +1,6 @@
 """``lidarseg infer`` on custom point clouds: every format round-trips, bad files stop the run, --sensor.
 
-One real point cloud (2,000 points of the shared SemanticKITTI scan, coordinates on a 1/1024 m grid and
+One real point cloud (2,000 points of the real SemanticKITTI scan, coordinates on a 1/1024 m grid and
 intensities k/255, so every format stores it exactly) is written by the tests in every supported
 format; each prediction must equal the one of the KITTI ``.bin``.
 """
@@ -22,8 +22,6 @@ from test_train_eval_infer import DATA, SEQ, data_overrides, run_json
 from lidarseg_cli.cli.app import main
 from lidarseg_cli.datasets.semantickitti import INFO
 from lidarseg_cli.engine.predictions import to_raw_labels
-
-pytestmark = pytest.mark.skipif(not SEQ.is_dir(), reason="shared SemanticKITTI scans not available")
 
 
 @pytest.fixture(scope="module")

@@ -1,4 +1,4 @@
-"""End to end on the shared real SemanticKITTI scans: train, eval, infer, profile through the CLI."""
+"""End to end on the real SemanticKITTI scans: train, eval, infer, profile through the CLI."""
 
 from __future__ import annotations
 
@@ -13,15 +13,15 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import KITTI_SEQ, SEMANTICKITTI_ROOT, require_test_data
 
 from lidarseg_cli.cli.app import main
 from lidarseg_cli.datasets.semantickitti import INFO
 from lidarseg_cli.metrics.semantickitti_official import evaluate_predictions
 
 REPO = Path(__file__).resolve().parents[2]
-DATA = REPO.parent / "shared" / "data" / "semantickitti"
-SEQ = DATA / "sequences" / "00"
-pytestmark = pytest.mark.skipif(not SEQ.is_dir(), reason="shared SemanticKITTI scans not available")
+DATA = SEMANTICKITTI_ROOT
+SEQ = require_test_data(KITTI_SEQ)
 
 ITERATIONS = 24
 

@@ -19,13 +19,14 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from helpers import SEMANTICKITTI_ROOT, require_test_data
 
 REPO = Path(__file__).resolve().parents[2]
 DEVKIT_VENV = REPO / ".venv-devkit"
 DEVKIT_SPEC = "nuscenes-devkit==1.2.0"
 MARKER = DEVKIT_VENV / "lidarseg-devkit.json"
 REFEREE = Path(__file__).resolve().parent / "referee.py"
-KITTI = Path(__file__).resolve().parents[2] / ".." / "shared" / "data" / "semantickitti"
+KITTI = SEMANTICKITTI_ROOT
 
 
 def _venv_python(venv: Path) -> Path:
@@ -97,17 +98,13 @@ def referee(devkit_python: Path) -> Callable[[dict[str, Any]], dict[str, Any]]:
 
 @pytest.fixture
 def kitti_root() -> Path:
-    """The read-only shared SemanticKITTI sample (sequence 00, three scans)."""
-    if not (KITTI / "sequences" / "00" / "velodyne").is_dir():
-        pytest.skip(f"shared SemanticKITTI sample not found at {KITTI}")
-    return KITTI.resolve()
+    """The real SemanticKITTI sample of the repository (sequence 00, three scans); tests must not change it."""
+    return require_test_data(KITTI / "sequences" / "00" / "velodyne").parents[2].resolve()
 
 
 @pytest.fixture
 def nusc_sample() -> Path:
-    """The read-only shared nuScenes sample (one LIDAR_TOP scan and its labels)."""
+    """The real nuScenes sample of the repository (one LIDAR_TOP scan and its labels)."""
     from nusc_helpers import NUSC_SAMPLE
 
-    if not (NUSC_SAMPLE / "samples" / "LIDAR_TOP").is_dir():
-        pytest.skip(f"shared nuScenes sample not found at {NUSC_SAMPLE}")
-    return NUSC_SAMPLE.resolve()
+    return require_test_data(NUSC_SAMPLE / "samples" / "LIDAR_TOP").parents[1].resolve()

@@ -12,16 +12,16 @@ from typing import NoReturn
 
 import numpy as np
 import pytest
+from helpers import NUSCENES_SAMPLE
 
 from lidarseg_cli.datasets.nuscenes import FINE_CLASS_NAMES, TABLES
 
-SHARED = Path(__file__).resolve().parents[2] / ".." / "shared" / "data"
-NUSC_SAMPLE = SHARED / "nuscenes-sample"
+NUSC_SAMPLE = NUSCENES_SAMPLE
 REAL_TOKEN = "5f6c1e0a0c3b444b97e78d2aa3fa34d2"
 
 
 def real_scan() -> tuple[Path, Path]:
-    """(pcd.bin, lidarseg.bin) of the shared real scan."""
+    """(pcd.bin, lidarseg.bin) of the real sample scan."""
     pcds = sorted((NUSC_SAMPLE / "samples" / "LIDAR_TOP").glob("*.pcd.bin"))
     label = NUSC_SAMPLE / "lidarseg" / "v1.0-trainval" / f"{REAL_TOKEN}_lidarseg.bin"
     return pcds[0], label
@@ -146,7 +146,7 @@ def make_dataroot(
 
 
 def copy_real_layout(dst: Path) -> Path:
-    """The shared sample's own folders (samples/, lidarseg/) copied to ``dst``."""
+    """The real sample's own folders (samples/, lidarseg/) copied to ``dst``."""
     shutil.copytree(NUSC_SAMPLE, dst)
     return dst
 

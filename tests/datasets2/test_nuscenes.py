@@ -199,8 +199,8 @@ def test_prepare_cli_and_registration(mini, tmp_path: Path) -> None:
     assert len([ln for ln in bad.stderr.strip().splitlines() if ln.strip()]) == 1
 
 
-def test_shared_sample_layout_reads(nusc_sample: Path, tmp_path: Path) -> None:
-    """The shared sample itself (no tables) decodes with the reader: 40 points, real class histogram."""
+def test_real_sample_layout_reads(nusc_sample: Path, tmp_path: Path) -> None:
+    """The real sample itself (no tables) decodes with the reader: 40 points, real class histogram."""
     pcd = next((nusc_sample / "samples" / "LIDAR_TOP").glob("*.pcd.bin"))
     label = nusc_sample / "lidarseg" / "v1.0-trainval" / f"{REAL_TOKEN}_lidarseg.bin"
     scan = nuscenes.read_nuscenes_scan(nuscenes.ScanRef(f"x/{REAL_TOKEN}", pcd, label))

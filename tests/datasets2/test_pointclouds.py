@@ -16,7 +16,7 @@ from lidarseg_cli.io.pointclouds import lzf_decompress, normalize_intensity
 
 @pytest.fixture
 def cloud(kitti_root: Path) -> np.ndarray:
-    """2,000 real points (x, y, z, remission in [0, 1]) of the shared SemanticKITTI scan."""
+    """2,000 real points (x, y, z, remission in [0, 1]) of the real SemanticKITTI scan."""
     pts = np.fromfile(kitti_root / "sequences/00/velodyne/000000.bin", dtype=np.float32).reshape(-1, 4)
     return np.ascontiguousarray(pts[::60][:2000])
 

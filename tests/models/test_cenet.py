@@ -3,11 +3,11 @@
 from __future__ import annotations
 
 from functools import cache
-from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
+from helpers import KITTI_SEQ, require_test_data
 
 from lidarseg_cli.config.presets import resolve
 from lidarseg_cli.data.batch import PointBatch, collate
@@ -17,7 +17,7 @@ from lidarseg_cli.models import count_parameters, create_model, list_models
 from lidarseg_cli.models.cenet import CENet
 from lidarseg_cli.models.knn import knn_labels
 
-SCANS = Path(__file__).resolve().parents[2] / ".." / "shared" / "data" / "semantickitti" / "sequences" / "00"
+SCANS = require_test_data(KITTI_SEQ)
 PARAMS = 6_781_452  # SPEC §2: ≈ 6.8 M
 
 

@@ -3,11 +3,11 @@
 from __future__ import annotations
 
 from functools import cache
-from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
+from helpers import KITTI_SEQ, require_test_data
 
 from lidarseg_cli.config.presets import resolve
 from lidarseg_cli.data.batch import PointBatch, collate
@@ -18,7 +18,7 @@ from lidarseg_cli.models.frnet import FRNet
 from lidarseg_cli.models.scatter import scatter_max
 from lidarseg_cli.transforms.projection import frustum_index
 
-SCANS = Path(__file__).resolve().parents[2] / ".." / "shared" / "data" / "semantickitti" / "sequences" / "00"
+SCANS = require_test_data(KITTI_SEQ)
 PARAMS = 10_028_991  # SPEC §2: ≈ 10.0 M
 
 

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 import torch
-from helpers import SEMANTICKITTI_ROOT
+from helpers import SEMANTICKITTI_ROOT, require_test_data
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -113,8 +113,7 @@ def test_majority_vote() -> None:
 
 
 def test_real_scan_fits_the_cylinder3d_grid() -> None:
-    if not SCAN.exists():
-        pytest.skip(f"SemanticKITTI sample scan not found at {SCAN}")
+    require_test_data(SCAN)
     points = torch.from_numpy(np.fromfile(SCAN, dtype=np.float32).reshape(-1, 4))
     g = CYLINDER3D_GRID.partition(points)
     assert g.cells.dtype == torch.int64 and g.offsets.dtype == torch.float32

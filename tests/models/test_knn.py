@@ -2,16 +2,15 @@
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 import torch
+from helpers import KITTI_SEQ, require_test_data
 
 from lidarseg_cli.datasets.semantickitti import INFO
 from lidarseg_cli.models.knn import gaussian_window, knn_labels, knn_votes
 from lidarseg_cli.transforms.projection import range_projection
 
-SCANS = Path(__file__).resolve().parents[2] / ".." / "shared" / "data" / "semantickitti" / "sequences" / "00"
+SCANS = require_test_data(KITTI_SEQ)
 
 
 def test_gaussian_window() -> None:

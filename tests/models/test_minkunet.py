@@ -14,7 +14,7 @@ from typing import Any, NoReturn
 import numpy as np
 import pytest
 import torch
-from helpers import SEMANTICKITTI_ROOT
+from helpers import SEMANTICKITTI_ROOT, require_test_data
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -66,8 +66,7 @@ def _native() -> Any:
 
 def _scan(index: int = 0) -> tuple[np.ndarray, np.ndarray]:
     points_path = DATA / "velodyne" / f"{index:06d}.bin"
-    if not points_path.exists():
-        pytest.skip(f"SemanticKITTI sample scans not found under {DATA}")
+    require_test_data(points_path)
     points = np.fromfile(points_path, dtype=np.float32).reshape(-1, 4)
     semantic = np.fromfile(DATA / "labels" / f"{index:06d}.label", dtype=np.uint32) & 0xFFFF
     return points, semantic.astype(np.int64)

@@ -8,13 +8,14 @@ import numpy as np
 import onnx
 import pytest
 import torch
+from helpers import KITTI_SEQ, require_test_data
 
 from lidarseg_cli.data.batch import collate
 from lidarseg_cli.errors import ConfigError
 from lidarseg_cli.export.onnx import OnnxExportable, check_onnx, export_onnx, run_onnx
 from lidarseg_cli.models import create_model
 
-SCANS = Path(__file__).resolve().parents[2] / ".." / "shared" / "data" / "semantickitti" / "sequences" / "00"
+SCANS = require_test_data(KITTI_SEQ)
 
 
 def _points(i: int) -> np.ndarray:

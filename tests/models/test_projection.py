@@ -4,11 +4,11 @@ from __future__ import annotations
 
 import math
 from functools import cache
-from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
+from helpers import KITTI_SEQ, require_test_data
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -21,7 +21,7 @@ from lidarseg_cli.transforms.projection import (
     range_projection,
 )
 
-SCANS = Path(__file__).resolve().parents[2] / ".." / "shared" / "data" / "semantickitti" / "sequences" / "00"
+SCANS = require_test_data(KITTI_SEQ)
 
 
 @cache

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 import torch
-from helpers import SEMANTICKITTI_ROOT
+from helpers import SEMANTICKITTI_ROOT, require_test_data
 
 from lidarseg_cli.backends.native import backend
 from lidarseg_cli.backends.points import voxelize
@@ -27,8 +27,7 @@ PARAMS = {"w16": (5_449_267, 5.45e6), "w20": (8_793_617, 8.79e6), "w32": (21_778
 def real_batch(index: int = 0, every: int = 1) -> PointBatch:
     """A real SemanticKITTI scan (optionally every ``every``-th point) with 19-class train ids."""
     path = DATA / "velodyne" / f"{index:06d}.bin"
-    if not path.exists():
-        pytest.skip(f"SemanticKITTI sample scans not found under {DATA}")
+    require_test_data(path)
     points = np.fromfile(path, dtype=np.float32).reshape(-1, 4)[::every]
     raw = (np.fromfile(DATA / "labels" / f"{index:06d}.label", dtype=np.uint32) & 0xFFFF)[::every]
     lut = np.full(1 << 16, IGNORE_INDEX, dtype=np.int64)

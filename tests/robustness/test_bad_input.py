@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from helpers import SEMANTICKITTI_ROOT, require_test_data
 
 from lidarseg_cli.cli.app import main
 from lidarseg_cli.config.schema import DatasetConfig, RunConfig
@@ -20,8 +21,7 @@ from lidarseg_cli.engine import checkpoint as ckpt
 from lidarseg_cli.engine.build import label_space
 
 REPO = Path(__file__).resolve().parents[2]
-KITTI = REPO.parent / "shared" / "data" / "semantickitti"
-needs_kitti = pytest.mark.skipif(not (KITTI / "sequences" / "00").is_dir(), reason="shared scans not available")
+KITTI = SEMANTICKITTI_ROOT
 
 
 def run_cli(capsys: pytest.CaptureFixture[str], args: list[str]) -> tuple[int, str]:
@@ -46,8 +46,7 @@ def snapshot(root: Path) -> dict[str, str]:
 @pytest.fixture
 def one_scan(tmp_path: Path) -> Path:
     """A writable data set root with one real scan (sequence 00, scan 000000)."""
-    if not (KITTI / "sequences" / "00").is_dir():
-        pytest.skip("shared scans not available")
+    require_test_data(KITTI / "sequences" / "00")
     seq = tmp_path / "kitti" / "sequences" / "00"
     for sub, suffix in (("velodyne", ".bin"), ("labels", ".label")):
         (seq / sub).mkdir(parents=True)
@@ -219,7 +218,6 @@ def test_bad_checkpoints(
 
 
 # -- work and output directories -------------------------------------------------------------------
-@needs_kitti
 def test_out_inside_the_dataset_root_is_refused(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     path = tmp_path / "m.pt"
     ckpt.save_checkpoint(_payload(), path)

@@ -9,6 +9,7 @@ from typing import Any
 import numpy as np
 import pytest
 import torch
+from helpers import KITTI_SEQ, kitti_scan
 
 from lidarseg_cli.backends.native import backend as native
 from lidarseg_cli.config.schema import EvalConfig
@@ -27,14 +28,13 @@ from lidarseg_cli.models.cylinder3d import Cylinder3D
 from lidarseg_cli.transforms.grids import CYLINDER3D_GRID, CylindricalGrid
 
 REPO = Path(__file__).resolve().parents[2]
-VELODYNE = REPO.parent / "shared" / "data" / "semantickitti" / "sequences" / "00" / "velodyne"
-needs_kitti = pytest.mark.skipif(not (VELODYNE / "000000.bin").is_file(), reason="shared scans not available")
+VELODYNE = KITTI_SEQ / "velodyne"
 CPU = torch.device("cpu")
 
 
 def real_points(index: int, keep: float = 1.0, seed: int = 0) -> torch.Tensor:
-    """Scan ``index`` of the shared SemanticKITTI sequence, a random ``keep`` fraction of its points."""
-    points = np.fromfile(VELODYNE / f"{index:06d}.bin", dtype=np.float32).reshape(-1, 4)
+    """Scan ``index`` of the real SemanticKITTI sequence, a random ``keep`` fraction of its points."""
+    points = np.fromfile(kitti_scan(index), dtype=np.float32).reshape(-1, 4)
     if keep < 1.0:
         rng = np.random.default_rng(seed)
         points = points[np.sort(rng.choice(len(points), int(len(points) * keep), replace=False))]
@@ -111,7 +111,6 @@ def test_tile_plan_covers_every_voxel_once_within_the_cap() -> None:
         plan_tiles(cells, 500, halo=2)  # the densest cell's window alone holds more
 
 
-@needs_kitti
 def test_exact_tiles_reproduce_the_one_pass_minkunet_logits() -> None:
     torch.manual_seed(0)
     model = create_model("minkunet", "18-w16", num_classes=19, voxel_size=0.05, backend=native)
@@ -127,7 +126,6 @@ def test_exact_tiles_reproduce_the_one_pass_minkunet_logits() -> None:
         assert cap < voxels.num_voxels
 
 
-@needs_kitti
 def test_exact_tiles_reproduce_the_one_pass_spvcnn_logits() -> None:
     torch.manual_seed(0)
     model = far_reaching(create_model("spvcnn", "w16", num_classes=19, voxel_size=0.05, backend=native))
@@ -140,7 +138,6 @@ def test_exact_tiles_reproduce_the_one_pass_spvcnn_logits() -> None:
         assert_tiles_reproduce(lambda o: spvcnn_tiles(model, voxels, batch.points, cap, o), reference, passes, cap)
 
 
-@needs_kitti
 def test_predict_takes_the_bounded_path_with_the_one_pass_predictions() -> None:
     torch.manual_seed(0)
     model = create_model("minkunet", "18-w16", num_classes=19, voxel_size=0.05, backend=native).eval()
@@ -165,7 +162,6 @@ def test_predict_takes_the_bounded_path_with_the_one_pass_predictions() -> None:
     assert float((tiled == plain).float().mean()) > 0.99
 
 
-@needs_kitti
 def test_cylinder3d_point_encoder_in_chunks_gives_the_same_predictions() -> None:
     torch.manual_seed(0)
     model = create_model("cylinder3d", "base", num_classes=19, grid_size=[96, 72, 12], backend=native).eval()
@@ -192,7 +188,6 @@ def _aggregated(sweeps: int, seed: int) -> torch.Tensor:
     return torch.from_numpy(np.concatenate(parts))
 
 
-@needs_kitti
 @pytest.mark.parametrize(
     ("family", "variant", "options"),
     [
