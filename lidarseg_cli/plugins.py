@@ -1,16 +1,18 @@
 """Entry-point plugins: discovery from metadata, lazy loading, isolation of broken plugins.
 
 One entry-point group per extension point (:data:`GROUPS`). Built-in components register through
-the same groups in the toolbox's own ``pyproject.toml``. Discovery reads entry-point metadata only;
-a plugin's code is imported the first time it is used. A plugin that fails to import, or declares an
-incompatible ``api_version``, is marked ``failed``/``incompatible`` and warned about once; every
-other command keeps working. With ``LIDARSEG_STRICT_PLUGINS=1`` such a failure is an error
-(exit code 6). On a name clash the built-in wins (otherwise the alphabetically first distribution)
-and both distributions are named.
+the same groups in the toolbox's own ``pyproject.toml``; the built-in subcommands, which are not entry
+points, are passed in as ``builtin_commands``. Discovery reads entry-point metadata only; a plugin's
+code is imported the first time it is used. A plugin that fails to import, is not of its group's
+type (:data:`CONTRACTS`), or declares an incompatible ``api_version``, is marked
+``failed``/``incompatible`` and warned about once; every other command keeps working. With
+``LIDARSEG_STRICT_PLUGINS=1`` such a failure is an error (exit code 6). On a name clash the built-in
+wins (otherwise the alphabetically first distribution) and both distributions are named.
 """
 
 from __future__ import annotations
 
+import importlib
 import os
 import sys
 from collections.abc import Iterable
@@ -31,8 +33,15 @@ GROUPS: dict[str, str] = {
     "augmentations": "lidarseg.augmentations",
     "datasets": "lidarseg.datasets",
     "presets": "lidarseg.presets",
+    "commands": "lidarseg.commands",
 }
 """Short name -> entry-point group of every extension point."""
+
+CONTRACTS: dict[str, str] = {"lidarseg.commands": "typer:Typer"}
+"""Entry-point group -> the type (``module:name``) its objects must be instances of, checked on load.
+
+Imported only when a plugin of that group is loaded, so discovery stays free of it.
+"""
 
 Status = Literal["installed", "ok", "failed", "incompatible", "shadowed"]
 
@@ -65,6 +74,8 @@ class PluginRecord:
     builtin: bool
     status: Status = "installed"
     error: str | None = None
+    summary: str = ""
+    """The distribution's one-line ``Summary`` metadata (shown by ``lidarseg --help`` for commands)."""
     entry_point: metadata.EntryPoint | None = field(default=None, repr=False, compare=False)
 
     def as_dict(self) -> dict[str, Any]:
@@ -87,9 +98,11 @@ class PluginRegistry:
     state), pass it to whatever needs plugins.
     """
 
-    def __init__(self, *, strict: bool | None = None, warn: bool = True) -> None:
+    def __init__(self, *, strict: bool | None = None, warn: bool = True, builtin_commands: Iterable[str] = ()) -> None:
         self.strict = strict_mode() if strict is None else strict
         self.warn = warn
+        self.builtin_commands = frozenset(builtin_commands)
+        """Names of the host's own subcommands: a ``lidarseg.commands`` entry point of that name is shadowed."""
         self._records: dict[str, list[PluginRecord]] = {}
         self._loaded: dict[tuple[str, str], Any] = {}
         self._warned: set[tuple[str, str]] = set()
@@ -107,7 +120,8 @@ class PluginRegistry:
         seen: set[tuple[str, str, str]] = set()
         for ep in metadata.entry_points(group=group):
             dist = ep.dist
-            dist_name = dist.metadata["Name"] if dist is not None else "unknown"
+            meta = dist.metadata if dist is not None else None
+            dist_name = meta["Name"] if meta is not None else "unknown"
             version = dist.version if dist is not None else "unknown"
             key = (ep.name, ep.value, dist_name)
             if key in seen:  # the same distribution visible twice on sys.path
@@ -121,18 +135,22 @@ class PluginRegistry:
                 distribution=dist_name,
                 version=version,
                 builtin=canonical == BUILTIN_DISTRIBUTION,
+                summary=(meta.get("Summary") or "") if meta is not None else "",
                 entry_point=ep,
             )
             by_name.setdefault(ep.name, []).append(record)
         records: list[PluginRecord] = []
         for name in sorted(by_name):
             candidates = sorted(by_name[name], key=lambda r: (not r.builtin, r.distribution.lower()))
-            winner, losers = candidates[0], candidates[1:]
+            if group == GROUPS["commands"] and name in self.builtin_commands:
+                winner_name, losers = BUILTIN_DISTRIBUTION, candidates
+            else:
+                winner_name, losers = candidates[0].distribution, candidates[1:]
             for loser in losers:
                 loser.status = "shadowed"
                 loser.error = (
-                    f"name clash in {group}: {name!r} is provided by {winner.distribution} and "
-                    f"{loser.distribution}; {winner.distribution} wins"
+                    f"name clash in {group}: {name!r} is provided by {winner_name} and "
+                    f"{loser.distribution}; {winner_name} wins"
                 )
                 self._report(loser)
             records.extend(candidates)
@@ -158,10 +176,13 @@ class PluginRegistry:
 
     # loading ---------------------------------------------------------------------------------
     def load(self, group: str, name: str) -> Any:
-        """Import and return the object behind an entry point; raise PluginError if it is broken."""
+        """Import and return the object behind an entry point; raise PluginError if it is broken.
+
+        The failure is raised, not also warned about: the caller asked for this plugin by name.
+        """
         group = _group_name(group)
         rec = self.record(group, name)
-        obj = self._try_load(rec)
+        obj = self._try_load(rec, report=False)
         if rec.status in ("failed", "incompatible"):
             raise PluginError(
                 f"plugin {name!r} ({group}, from {rec.distribution} {rec.version}) cannot be used: {rec.error}",
@@ -184,7 +205,7 @@ class PluginRegistry:
                 out[rec.name] = obj
         return out
 
-    def _try_load(self, rec: PluginRecord) -> Any:
+    def _try_load(self, rec: PluginRecord, *, report: bool = True) -> Any:
         key = (rec.group, rec.name)
         if key in self._loaded:
             return self._loaded[key]
@@ -196,13 +217,18 @@ class PluginRegistry:
         except Exception as exc:  # a plugin may fail in any way; isolate it
             rec.status = "failed"
             rec.error = f"{type(exc).__name__}: {exc}".strip()
-            self._report(rec)
-            return None
-        wanted = getattr(obj, "api_version", PLUGIN_API_VERSION)
-        if not isinstance(wanted, int) or wanted > PLUGIN_API_VERSION:
-            rec.status = "incompatible"
-            rec.error = f"needs plugin API {wanted}, this lidarseg provides {PLUGIN_API_VERSION}"
-            self._report(rec)
+        else:
+            contract = CONTRACTS.get(rec.group)
+            wanted = getattr(obj, "api_version", PLUGIN_API_VERSION)
+            if contract is not None and not isinstance(obj, _contract_type(contract)):
+                rec.status = "failed"
+                rec.error = f"{rec.value} is a {type(obj).__name__}, not a {contract.replace(':', '.')}"
+            elif not isinstance(wanted, int) or wanted > PLUGIN_API_VERSION:
+                rec.status = "incompatible"
+                rec.error = f"needs plugin API {wanted}, this lidarseg provides {PLUGIN_API_VERSION}"
+        if rec.status in ("failed", "incompatible"):
+            if report:
+                self._report(rec)
             return None
         rec.status = "ok"
         self._loaded[key] = obj
@@ -224,6 +250,14 @@ class PluginRegistry:
                 f"{rec.status}: {rec.error}",
                 file=sys.stderr,
             )
+
+
+def _contract_type(spec: str) -> type:
+    """The type named by a :data:`CONTRACTS` entry (``module:name``), imported on first use."""
+    module, _, name = spec.partition(":")
+    found = getattr(importlib.import_module(module), name)
+    assert isinstance(found, type), spec
+    return found
 
 
 def iter_groups(selected: str | None) -> Iterable[str]:

@@ -11,12 +11,14 @@ import typer
 
 from lidarseg_cli import __version__
 from lidarseg_cli.cli import augment, bench, evaluate, infer, plugins_cmd, prepare, presets_cmd, profile, train
+from lidarseg_cli.cli.commands import RootGroup
 from lidarseg_cli.errors import ExitCode, LidarsegError
 
 EXIT_CODES_HELP = (
     "Exit codes: 0 ok · 2 usage error or capability not built yet · 3 invalid preset/config · "
-    "4 data missing or malformed · 5 backend/device unavailable · 6 plugin failure "
-    "(LIDARSEG_STRICT_PLUGINS=1) · 7 another rank of a distributed run failed or timed out · 130 interrupted."
+    "4 data missing or malformed · 5 backend/device unavailable · 6 plugin failure (a broken plugin that is "
+    "used; any plugin problem with LIDARSEG_STRICT_PLUGINS=1) · 7 another rank of a distributed run failed or "
+    "timed out · 130 interrupted."
 )
 
 
@@ -30,6 +32,7 @@ class State:
 
 
 app = typer.Typer(
+    cls=RootGroup,  # the built-ins below, then the `lidarseg.commands` plugins (lazily)
     name="lidarseg",
     help="Train, evaluate, benchmark and run LiDAR semantic-segmentation models.",
     epilog=EXIT_CODES_HELP,

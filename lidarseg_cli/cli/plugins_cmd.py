@@ -7,12 +7,14 @@ from typing import Annotated
 import typer
 from rich.table import Table
 
+from lidarseg_cli.cli.commands import builtin_commands
 from lidarseg_cli.cli.output import emit_json, stdout
 from lidarseg_cli.errors import PluginError
 from lidarseg_cli.plugins import GROUPS, PluginRegistry, iter_groups, strict_mode
 
 app = typer.Typer(
-    help="List the installed plugins (models, backends, augmentations, datasets, presets).", no_args_is_help=True
+    help="List the installed plugins (models, backends, augmentations, datasets, presets, commands).",
+    no_args_is_help=True,
 )
 
 STATUS_STYLE = {"ok": "green", "installed": "cyan", "failed": "red", "incompatible": "red", "shadowed": "yellow"}
@@ -20,6 +22,7 @@ STATUS_STYLE = {"ok": "green", "installed": "cyan", "failed": "red", "incompatib
 
 @app.command("list")
 def list_plugins(
+    ctx: typer.Context,
     group: Annotated[
         str | None,
         typer.Option("--group", "-g", help=f"Only this group: {', '.join(GROUPS)} (or the full group name)."),
@@ -36,9 +39,9 @@ def list_plugins(
 
     Without --check only entry-point metadata is read (status 'installed'); with --check each plugin
     is imported and reported 'ok', 'failed' or 'incompatible' with its error. A name claimed by two
-    distributions shows the loser as 'shadowed'.
+    distributions shows the loser as 'shadowed', and so does a plugin command named like a built-in one.
     """
-    registry = PluginRegistry(strict=False, warn=False)
+    registry = PluginRegistry(strict=False, warn=False, builtin_commands=builtin_commands(ctx))
     records = []
     for name in iter_groups(group):
         records.extend(registry.check(name) if check else registry.records(name))
