@@ -29,8 +29,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from lidarseg_cli.bench.ops import DEFAULT_SCAN, _cpu_model
-from lidarseg_cli.errors import DataError
+from lidarseg_cli.bench.ops import _cpu_model
 
 SCHEMA = "lidarseg.bench/1"
 DEFAULT_PRESET = "minkunet-34-w32"
@@ -129,16 +128,15 @@ def _sync(device: torch.device) -> Callable[[], None]:
     return (lambda: torch.cuda.synchronize(device)) if device.type == "cuda" else (lambda: None)
 
 
-def load_scan(scan: Path | None, device: torch.device, seed: int = 0) -> tuple[Any, Path]:
-    """The scan as a one-scan :class:`PointBatch` with seeded random labels (timing needs no truth)."""
+def load_scan(scan: Path | None, device: torch.device, seed: int = 0) -> tuple[Any, str]:
+    """The scan (default: the built-in one) as a one-scan :class:`PointBatch` with seeded random labels
+    (timing needs no truth), and its name."""
+    from lidarseg_cli.bench.scan import bench_scan
     from lidarseg_cli.data.batch import collate
 
-    path = Path(scan) if scan is not None else DEFAULT_SCAN
-    if not path.exists():
-        raise DataError(f"benchmark scan not found: {path}", hint="pass --scan PATH to a KITTI .bin file")
-    points = np.fromfile(path, dtype=np.float32).reshape(-1, 4)
-    labels = np.random.default_rng(seed).integers(0, 19, points.shape[0])
-    return collate([{"points": points, "labels": labels}]).to(device), path
+    source = bench_scan(scan)
+    labels = np.random.default_rng(seed).integers(0, 19, source.points.shape[0])
+    return collate([{"points": source.points, "labels": labels}]).to(device), source.name
 
 
 def build_bench_model(preset: str, voxel_size: float | None, seed: int = 0) -> tuple[torch.nn.Module, dict[str, Any]]:
@@ -205,7 +203,7 @@ def benchmark_models(
     registry = PluginRegistry()
     names = list(backends) if backends else registry.names("backends")
     names = ["native", *[n for n in names if n != "native"]]  # first: the reference for parity and ratios
-    batch, scan_path = load_scan(scan, dev)
+    batch, scan_name = load_scan(scan, dev)
     reference, model_info = build_bench_model(preset, voxel_size)
     reference = reference.to(dev)
     state = copy.deepcopy(reference.state_dict())
@@ -288,7 +286,7 @@ def benchmark_models(
             }
     return {
         "model": model_info,
-        "scan": {"path": str(scan_path), "points": int(batch.points.shape[0]), "voxels": num_voxels},
+        "scan": {"name": scan_name, "path": scan_name, "points": int(batch.points.shape[0]), "voxels": num_voxels},
         "settings": {
             "threads": threads,
             "repeats": repeats,

@@ -1,6 +1,7 @@
-"""Per-operation benchmark of a sparse backend on a real scan (``lidarseg bench-backend``).
+"""Per-operation benchmark of a sparse backend on one scan (``lidarseg bench-backend --ops``).
 
-Voxelizes one SemanticKITTI scan, then times for every op and channel width: the kernel-map build,
+Voxelizes one scan (a SemanticKITTI ``.bin``, default: the built-in synthetic scan of
+:mod:`lidarseg_cli.bench.scan`), then times for every op and channel width: the kernel-map build,
 the forward and forward+backward passes (median and inter-quartile spread), and the achieved
 GFLOP/s (``2 × pairs × C_in × C_out`` per pass, three passes' worth for forward+backward) as a
 fraction of the machine's ``torch.mm`` ceiling measured in the same run. Low-precision dtypes run
@@ -25,20 +26,9 @@ import numpy as np
 import torch
 
 from lidarseg_cli.backends.base import SparseBackend, SparseCache, SparseTensor
-from lidarseg_cli.errors import BackendError, DataError
+from lidarseg_cli.errors import BackendError
 
 SCHEMA = "lidarseg.bench-ops/1"
-DEFAULT_SCAN = (
-    Path(__file__).resolve().parents[2]
-    / ".."
-    / "shared"
-    / "data"
-    / "semantickitti"
-    / "sequences"
-    / "00"
-    / "velodyne"
-    / "000000.bin"
-)
 WIDTHS: tuple[tuple[int, int], ...] = ((4, 32), (32, 32), (64, 64), (128, 128))
 OPS: dict[str, dict[str, Any]] = {
     "subm_k3": {"kernel_size": (3, 3, 3), "stride": (1, 1, 1), "padding": (0, 0, 0), "transposed": False},
@@ -114,15 +104,14 @@ def benchmark_ops(
 ) -> dict[str, Any]:
     """Run the per-op benchmark and return a JSON-serialisable result (schema ``lidarseg.bench-ops/1``)."""
     from lidarseg_cli.backends.points import voxelize
+    from lidarseg_cli.bench.scan import bench_scan
 
     be = load_backend(backend_name)
-    scan = Path(scan) if scan is not None else DEFAULT_SCAN
-    if not scan.exists():
-        raise DataError(f"benchmark scan not found: {scan}", hint="pass --scan PATH to a KITTI .bin file")
+    source = bench_scan(scan)
     torch.set_num_threads(threads)
     dev = torch.device(device)
     sync = _sync_fn(dev)
-    points = torch.from_numpy(np.fromfile(scan, dtype=np.float32).reshape(-1, 4)).to(dev)
+    points = torch.from_numpy(source.points).to(dev)
     vox = voxelize(points, voxel_size)
     t_vox = _timeit(lambda: voxelize(points, voxel_size), repeats, 1, sync)
     ceilings = {name: matmul_ceiling(getattr(torch, name), dev) for name in dict.fromkeys(("float32", *dtypes))}
@@ -153,7 +142,7 @@ def benchmark_ops(
     return {
         "schema": SCHEMA,
         "backend": be.name,
-        "scan": str(scan.resolve()),
+        "scan": source.name,
         "points": int(points.shape[0]),
         "voxels": vox.num_voxels,
         "voxel_size": voxel_size,

@@ -30,36 +30,20 @@ import torch
 from torch import nn
 
 from lidarseg_cli.bench.models import peak_memory
-from lidarseg_cli.bench.ops import DEFAULT_SCAN
 from lidarseg_cli.config.schema import RunConfig
-from lidarseg_cli.errors import ConfigError, DataError
+from lidarseg_cli.errors import ConfigError
 
 SCHEMA = "lidarseg.profile/1"
 
 
 def _read_batch(scan: Path | None, device: torch.device, seed: int) -> tuple[Any, str]:
+    """Read + collate the scan (default: the built-in one) with seeded random labels; and its name."""
+    from lidarseg_cli.bench.scan import bench_scan
     from lidarseg_cli.data.batch import collate
 
-    if scan is None:
-        if DEFAULT_SCAN.exists():
-            scan = DEFAULT_SCAN
-        else:  # a synthetic ring scan: 64 beams × 1,800 azimuths
-            rng = np.random.default_rng(seed)
-            az = rng.uniform(-np.pi, np.pi, 115_200)
-            el = rng.uniform(-0.43, 0.05, az.size)
-            r = rng.uniform(3, 60, az.size)
-            pts = np.stack(
-                [r * np.cos(el) * np.cos(az), r * np.cos(el) * np.sin(az), r * np.sin(el), rng.uniform(0, 1, az.size)],
-                1,
-            ).astype(np.float32)
-            labels = rng.integers(0, 19, az.size)
-            return collate([{"points": pts, "labels": labels}]).to(device), "synthetic"
-    path = Path(scan)
-    if not path.exists():
-        raise DataError(f"profile scan not found: {path}", hint="pass --scan PATH to a KITTI .bin file")
-    points = np.fromfile(path, dtype=np.float32).reshape(-1, 4)
-    labels = np.random.default_rng(seed).integers(0, 19, points.shape[0])
-    return collate([{"points": points, "labels": labels}]).to(device), str(path)
+    source = bench_scan(scan, what="profile")
+    labels = np.random.default_rng(seed).integers(0, 19, source.points.shape[0])
+    return collate([{"points": source.points, "labels": labels}]).to(device), source.name
 
 
 def _leaf_modules(model: nn.Module) -> list[tuple[str, nn.Module]]:
@@ -233,6 +217,7 @@ def profile_model(
         "device": str(dev),
         "threads": threads,
         "scan": {
+            "name": scan_label,
             "source": scan_label,
             "points": int(batch.points.shape[0]),
             "voxels": int(voxels.coords.shape[0]),

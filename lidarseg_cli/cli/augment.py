@@ -1,4 +1,4 @@
-"""``lidarseg augment preview``: before/after bird's-eye views of a preset's augmentations on a real scan."""
+"""``lidarseg augment preview``: before/after bird's-eye views of a preset's augmentations on a scan."""
 
 from __future__ import annotations
 
@@ -43,6 +43,36 @@ def _read_scan(path: Path, info: Any) -> Any:
     return Scan(points, None, None)
 
 
+def _dataset_pair(cfg: Any) -> tuple[Any, Any, str, str] | DataError:
+    """The first two scans of the preset's train split, or the DataError that says why it cannot be read."""
+    from lidarseg_cli.augmentations.base import Scan
+    from lidarseg_cli.data.loader import build_dataset
+
+    try:
+        dataset = build_dataset(cfg.dataset, "train")
+        if len(dataset) == 0:
+            return DataError(f"the train split of {cfg.dataset.name} is empty", hint="pass --scan FILE")
+        items = [dataset[0], dataset[1 % len(dataset)]]
+    except DataError as exc:
+        return exc
+    first, second = (Scan(it["points"], it.get("labels"), it.get("instance")) for it in items)
+    return first, second, str(items[0].get("scan_id")), str(items[1].get("scan_id"))
+
+
+def _builtin_pair(registry: Any) -> tuple[Any, Any, str, str, Any]:
+    """The two built-in synthetic scans as augmentation scans, their names and the synthetic data set's
+    class info (their labels are SemanticKITTI raw ids of the synthetic classes)."""
+    from lidarseg_cli.augmentations.base import Scan
+    from lidarseg_cli.bench.scan import builtin_scan
+
+    info = registry.load("datasets", "synthetic").info
+    scans = [builtin_scan(0), builtin_scan(1)]
+    first, second = (
+        Scan(s.points, info.map_labels(s.raw).astype("int64"), (s.raw >> 16).astype("int64")) for s in scans
+    )
+    return first, second, scans[0].name, scans[1].name, info
+
+
 def _next_scan(path: Path) -> Path:
     """The file after ``path`` in its folder (wrapping), else ``path`` itself."""
     files = sorted(p for p in path.parent.iterdir() if p.suffix == path.suffix)
@@ -81,7 +111,11 @@ def preview(
     out: Annotated[Path, typer.Option("--out", "-o", help="Directory for the PNG files.")],
     scan: Annotated[
         Path | None,
-        typer.Option("--scan", help="Scan file (.bin; labels from ../labels/); default: the preset's train split."),
+        typer.Option(
+            "--scan",
+            help="Scan file (.bin; labels from ../labels/); default: the first two scans of the preset's train "
+            "split when its data set is on this machine, else two built-in synthetic 64-beam scans.",
+        ),
     ] = None,
     other: Annotated[
         Path | None, typer.Option("--other", help="Second scan for mixing (default: the next scan).")
@@ -106,15 +140,17 @@ def preview(
         first, second = _read_scan(scan, info), _read_scan(other, info)
         first_id, second_id = str(scan), str(other)
     else:
-        from lidarseg_cli.augmentations.base import Scan
-        from lidarseg_cli.data.loader import build_dataset
-
-        dataset = build_dataset(cfg.dataset, "train")
-        if len(dataset) == 0:
-            raise DataError(f"the train split of {cfg.dataset.name} is empty", hint="pass --scan FILE")
-        items = [dataset[0], dataset[1 % len(dataset)]]
-        first, second = (Scan(it["points"], it.get("labels"), it.get("instance")) for it in items)
-        first_id, second_id = (str(it.get("scan_id")) for it in items)
+        pair = _dataset_pair(cfg)
+        if isinstance(pair, DataError):
+            first, second, first_id, second_id, info = _builtin_pair(registry)
+            stderr().print(
+                f"{pair.message}: previewing on the built-in scans {first_id} and {second_id} "
+                "(pass --scan FILE for your own)",
+                highlight=False,
+                markup=False,
+            )
+        else:
+            first, second, first_id, second_id = pair
     steps = _preview_steps(cfg, registry, show_all)
     if not steps:
         raise UsageError(f"preset {preset!r} has no augmentations", hint="pass --all to preview the built-in ones")

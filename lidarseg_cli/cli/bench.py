@@ -25,7 +25,11 @@ def bench_backend(
     ] = "minkunet-34-w32",
     scan: Annotated[
         Path | None,
-        typer.Option("--scan", help="Scan to time on (.bin, SemanticKITTI format); default: the shared real scan."),
+        typer.Option(
+            "--scan",
+            help="Scan to time on (.bin, SemanticKITTI format); default: the built-in synthetic 64-beam scan, "
+            "sized like SemanticKITTI 00/000000.",
+        ),
     ] = None,
     voxel_size: Annotated[
         float | None, typer.Option("--voxel-size", help="Voxel edge in metres (default: the preset's / 0.05).")
@@ -107,7 +111,7 @@ def _per_op(
     target: object,
     as_json: bool,
 ) -> None:
-    from lidarseg_cli.bench.ops import DEFAULT_SCAN, OPS, benchmark_ops, render_ops_table
+    from lidarseg_cli.bench.ops import OPS, benchmark_ops, render_ops_table
     from lidarseg_cli.cli.output import stderr
     from lidarseg_cli.engine.device import load_backend
     from lidarseg_cli.plugins import PluginRegistry
@@ -119,12 +123,11 @@ def _per_op(
     unknown = [o for o in wanted if o not in OPS]
     if unknown:
         raise UsageError(f"unknown op(s) {', '.join(unknown)}", hint=f"choose from {OPS_HELP}")
-    scan = scan or DEFAULT_SCAN
     for name in names:  # refuse unusable backends before any timing starts
         load_backend(name, target, amp=False)  # type: ignore[arg-type]
     runs = []
     for name in names:
-        stderr().print(f"[bold]bench-backend[/]: {name} on {scan}")
+        stderr().print(f"[bold]bench-backend[/]: {name} on {scan or 'the built-in scan'}")
         runs.append(
             benchmark_ops(
                 name,

@@ -19,7 +19,7 @@ def profile(
     overrides: SetOption = None,
     scan: Annotated[
         Path | None,
-        typer.Option("--scan", help="Scan to profile on (.bin); default: the shared real scan, else a synthetic one."),
+        typer.Option("--scan", help="Scan to profile on (.bin); default: the built-in synthetic 64-beam scan."),
     ] = None,
     params_only: Annotated[
         bool, typer.Option("--params-only", help="Only count trainable parameters (no scan, no timing; fast).")

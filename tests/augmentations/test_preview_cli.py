@@ -76,3 +76,19 @@ def test_command_module_does_not_import_torch() -> None:
     code = "import sys, lidarseg_cli.cli.augment, lidarseg_cli.augmentations.preview; print('torch' in sys.modules)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False"
+
+
+def test_preview_without_data_uses_the_builtin_scans_and_names_them(tmp_path, monkeypatch) -> None:
+    from lidarseg_cli.bench.scan import builtin_scan
+
+    monkeypatch.chdir(tmp_path)  # no ./data/semantickitti here, and no LIDARSEG_DATA
+    monkeypatch.delenv("LIDARSEG_DATA", raising=False)
+    result = CliRunner().invoke(
+        app, ["preview", "--preset", "minkunet-34-w32-mix", "--out", str(tmp_path / "png"), "--json", "--size", "100"]
+    )
+    assert result.exit_code == 0, result.output
+    doc = json.loads(result.stdout)
+    assert doc["scan"] == builtin_scan(0).name and doc["other"] == builtin_scan(1).name
+    lasermix = next(a for a in doc["augmentations"] if a["name"] == "random_choice/lasermix")
+    assert lasermix["from_first"] > 1000 and lasermix["from_second"] > 1000
+    assert "no semantickitti data found" in result.stderr and "built-in scans" in result.stderr

@@ -4,18 +4,17 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from helpers import kitti_scan
 
-from lidarseg_cli.bench.ops import DEFAULT_SCAN
 from lidarseg_cli.bench.profile import profile_model
 from lidarseg_cli.config.presets import resolve
 
 
 @pytest.fixture(scope="module")
 def small_scan(tmp_path_factory: pytest.TempPathFactory):
-    if not DEFAULT_SCAN.exists():
-        return None  # the engine falls back to a synthetic scan
+    """The real scan within 25 m."""
     path = tmp_path_factory.mktemp("scan") / "small.bin"
-    pts = np.fromfile(DEFAULT_SCAN, dtype=np.float32).reshape(-1, 4)
+    pts = np.fromfile(kitti_scan(0), dtype=np.float32).reshape(-1, 4)
     pts[np.linalg.norm(pts[:, :2], axis=1) < 25].tofile(path)
     return path
 
