@@ -23,6 +23,7 @@ EXAMPLE = {
     ("lidarseg.models", "pointmlp"),
     ("lidarseg.augmentations", "jitter"),
     ("lidarseg.presets", "example"),
+    ("lidarseg.commands", "example-info"),
 }
 
 
