@@ -64,12 +64,13 @@ class PluginCommand(TyperCommand):
     def load(self) -> TyperCommand | TyperGroup:
         """Import the plugin and build its click command; a broken plugin raises PluginError."""
         app = self.registry.load(GROUPS["commands"], self.record.name)
-        where = f"plugin command {self.record.name!r} (from {self.record.distribution} {self.record.version})"
+        rec = self.record
         try:
             command = get_command(app)  # a TyperGroup, or the TyperCommand of a one-command app
         except Exception as exc:  # typer rejects the app's definition (no command, bad annotation, ...)
             raise PluginError(
-                f"{where} cannot be built: {type(exc).__name__}: {exc}",
+                f"plugin {rec.name!r} ({rec.group}, from {rec.distribution} {rec.version}) cannot be used: "
+                f"typer cannot build it: {type(exc).__name__}: {exc}",
                 hint="fix or uninstall that distribution",
             ) from exc
         return cast(TyperCommand | TyperGroup, command)

@@ -153,7 +153,7 @@ def test_a_broken_command_plugin_fails_only_itself(tmp_path: Path) -> None:
         assert notapp.returncode == ExitCode.PLUGIN
         assert "lidarseg_notapp_cmd:app is a function, not a typer.Typer" in _one_error_line(notapp)
         empty = run_cli("empty", env={**env, **strict})
-        assert empty.returncode == ExitCode.PLUGIN and "cannot be built" in _one_error_line(empty)
+        assert empty.returncode == ExitCode.PLUGIN and "cannot be used: typer cannot build it" in _one_error_line(empty)
     checked = _plugins(env, "--check")
     assert checked["broken"]["status"] == "failed" and "no_such_module_cmd" in checked["broken"]["error"]
     assert checked["notapp"]["status"] == "failed" and "not a typer.Typer" in checked["notapp"]["error"]
