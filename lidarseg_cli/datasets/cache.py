@@ -1,16 +1,23 @@
-"""The HDF5 scan cache: build (parallel, resumable, atomic), validate, and read by scan.
+"""The HDF5 scan cache: build (parallel, resumable, atomic, one writer at a time), validate, and read by scan.
 
 One file per data set and split, ``<cache dir>/<dataset>/<split>-<key>.h5`` (``key`` = digest of the
 source root, sequences and label folder). Layout (``docs/datasets.md``): all scans concatenated in
 ``/points`` float32 [P, 4], ``/labels`` uint8 [P] (train ids) and ``/raw_labels`` uint32 [P], indexed
-by ``/offsets`` int64 [S + 1]; per-scan ``/scan_ids``, ``/paths``, ``/counts``, ``/digests`` and
-``/stat`` (size and mtime of the sources, for the fast freshness check).
+by ``/offsets`` int64 [S + 1]; per-scan ``/scan_ids``, ``/paths``, ``/counts``, ``/digests``,
+``/stat`` (size and mtime of the sources, for the fast freshness check) and ``/checksums``.
 
 Building: worker processes read, validate, map and hash scans and each writes a per-scan shard
 (``<cache>.parts/<scan>.npz``, atomically); the parent alone writes the HDF5 file, into a temporary
 file in the same directory that is ``os.replace``-d into place when complete. An interrupted build
 leaves only shards (never a half cache where readers look); a rerun reuses every shard whose sources
-are unchanged. numpy/h5py only.
+are unchanged. A build holds ``<cache>.lock`` (an OS file lock through ``filelock``, released by the
+kernel when its holder dies), so concurrent ``prepare`` runs wait for each other and reuse the result;
+readers take no lock.
+
+Integrity: every scan's points, labels and raw labels carry a checksum (:func:`_checksum`) that
+:class:`CacheSource` verifies on every read, and the index (scan list, offsets, per-scan metadata,
+attributes) carries a digest verified on open; damage is a :class:`DataError` naming the file and the
+scan. numpy/h5py/filelock only.
 """
 
 from __future__ import annotations
@@ -32,19 +39,28 @@ from typing import Any
 
 import h5py
 import numpy as np
+from filelock import FileLock, Timeout
 
 from lidarseg_cli import __version__
 from lidarseg_cli.datasets.base import DatasetInfo, DatasetSpec, Scan, ScanRef, make_item
 from lidarseg_cli.errors import DataError, LidarsegError
 
-SCHEMA_VERSION = 1
-"""Version of the cache layout; a file with another version is rebuilt by ``prepare``."""
+SCHEMA_VERSION = 2
+"""Version of the cache layout; a file with another version is rebuilt by ``prepare``.
+
+2: per-scan ``/checksums`` and the ``index_digest`` attribute (1 had no integrity checks)."""
 
 FORMAT = "lidarseg.scan-cache"
 DEFAULT_COMPRESSION = "none"
 """Chosen by measurement (docs/datasets.md, "Measured"): float xyz barely compresses, reads dominate."""
 
 _DELAY_ENV = "LIDARSEG_TEST_SCAN_DELAY"  # test-only: seconds to sleep per scan, to interrupt a build
+_BLOCK_WORDS = 512  # the checksum's second sum weights 4 KiB blocks (512 little-endian 64-bit words)
+_INDEX = ("offsets", "counts", "scan_ids", "paths", "digests", "stat", "checksums")
+"""The datasets the index digest covers (with every attribute but the digest itself)."""
+REBUILD_HINT = (
+    "rebuild it: rerun `lidarseg prepare` for this data set with --rebuild (add --verify to list every damaged scan)"
+)
 
 
 def cache_root(cache_dir: str | os.PathLike[str] | None = None) -> Path:
@@ -82,6 +98,51 @@ def _stat(ref: ScanRef) -> list[int]:
 # validation of existing files
 
 
+def _checksum(a: np.ndarray) -> np.ndarray:
+    """uint64 [2] of an array's bytes: the sum of its 4 KiB blocks and their position-weighted sum (mod 2^64).
+
+    Fletcher's two-sum construction with 4 KiB blocks as its unit, over little-endian 64-bit words:
+    one change anywhere changes the first sum, and blocks moved, swapped or overwritten with other data
+    change at least one of them (a false match is about 2^-64 for random damage). It is two memory-bound
+    numpy passes, ~0.05 ms for a 2 MB scan: stdlib ``zlib.crc32`` and HDF5's fletcher32 filter cost
+    30-50 % of the random-read speed (docs/datasets.md, "Integrity"). Not a defence against tampering.
+    """
+    data = np.ascontiguousarray(a).reshape(-1).view(np.uint8)
+    n = data.size // 8
+    words = data[: n * 8].view("<u8")
+    blocks = np.add.reduceat(words, np.arange(0, n, _BLOCK_WORDS)) if n else np.zeros(0, np.uint64)
+    if data.size > n * 8:  # the 1-7 trailing bytes, zero-padded, end the last block (or make one)
+        tail = np.uint64(int.from_bytes(data[n * 8 :].tobytes(), "little"))
+        if n % _BLOCK_WORDS:
+            blocks[-1] += tail
+        else:
+            blocks = np.append(blocks, tail)
+    weights = np.arange(1, blocks.size + 1, dtype=np.uint64)
+    return np.array([np.add.reduce(blocks, dtype=np.uint64), np.dot(blocks, weights)], dtype=np.uint64)
+
+
+def _plain(value: Any) -> Any:
+    return value.item() if isinstance(value, np.generic) else value
+
+
+def _index_digest(f: h5py.File) -> str:
+    """blake2b of the index datasets and the attributes (all but ``index_digest``): damage in the index shows."""
+    h = hashlib.blake2b(digest_size=16)
+    for name in _INDEX:
+        if name not in f:
+            h.update(f"no {name};".encode())
+            continue
+        data = f[name][()]
+        if data.dtype.kind == "O":
+            h.update(json.dumps([x.decode() if isinstance(x, bytes) else str(x) for x in data]).encode())
+        else:
+            h.update(f"{name}{data.dtype.str}{data.shape};".encode())
+            h.update(np.ascontiguousarray(data).tobytes())
+    attrs = {k: _plain(v) for k, v in f.attrs.items() if k != "index_digest"}
+    h.update(json.dumps(attrs, sort_keys=True, default=str).encode())
+    return h.hexdigest()
+
+
 @dataclass
 class CacheState:
     """What an existing cache file is: ``fresh``, ``stale`` (with a reason) — corrupt ones raise."""
@@ -90,25 +151,40 @@ class CacheState:
     reason: str
 
 
+def _corrupt(path: Path) -> DataError:
+    return DataError(
+        f"cache file {path} is corrupt or not an HDF5 file",
+        hint="delete it and rerun `lidarseg prepare` (or pass --rebuild)",
+    )
+
+
 def open_checked(path: Path) -> h5py.File:
-    """Open a cache file read-only; DataError if it is corrupt, foreign, or of another schema version."""
+    """Open a cache file read-only; DataError if it is corrupt, foreign, damaged, or of another schema version."""
     try:
         f = h5py.File(path, "r")
     except OSError:
-        raise DataError(
-            f"cache file {path} is corrupt or not an HDF5 file",
-            hint="delete it and rerun `lidarseg prepare` (or pass --rebuild)",
-        ) from None
-    if f.attrs.get("format") != FORMAT:
+        raise _corrupt(path) from None
+    try:
+        if f.attrs.get("format") != FORMAT:
+            raise DataError(
+                f"{path} is not a lidarseg scan cache (foreign HDF5 file)",
+                hint="move it out of the cache directory or pass --rebuild to replace it",
+            )
+        version = int(f.attrs.get("schema_version", 0))
+        if version != SCHEMA_VERSION:
+            raise StaleSchema(version, path)
+        if f.attrs.get("index_digest") != _index_digest(f):
+            raise DataError(
+                f"the index of cache file {path} is damaged (its scan list, offsets, checksums or attributes "
+                "do not match their digest)",
+                hint=REBUILD_HINT,
+            )
+    except OSError:
         f.close()
-        raise DataError(
-            f"{path} is not a lidarseg scan cache (foreign HDF5 file)",
-            hint="move it out of the cache directory or pass --rebuild to replace it",
-        )
-    version = int(f.attrs.get("schema_version", 0))
-    if version != SCHEMA_VERSION:
+        raise _corrupt(path) from None
+    except BaseException:
         f.close()
-        raise StaleSchema(version, path)
+        raise
     return f
 
 
@@ -278,13 +354,19 @@ def write_cache(
             dpoints = create("points", (total, 4), np.float32)
             dlabels = create("labels", (total,), np.uint8) if labelled else None
             draw = create("raw_labels", (total,), np.uint32) if labelled else None
+            sums = np.zeros((len(metas), 3 if labelled else 1, 2), dtype=np.uint64)
             for i, m in enumerate(metas):
                 s, e = int(offsets[i]), int(offsets[i + 1])
                 with np.load(parts / _shard_name(m["scan_id"])) as z:
-                    dpoints[s:e] = z["points"]
+                    points = z["points"].astype(np.float32, copy=False)  # checksums are of the stored bytes
+                    dpoints[s:e] = points
+                    sums[i, 0] = _checksum(points)
                     if dlabels is not None and draw is not None:
-                        dlabels[s:e] = z["labels"]
-                        draw[s:e] = z["raw"]
+                        labels, raw = z["labels"].astype(np.uint8), z["raw"].astype(np.uint32, copy=False)
+                        dlabels[s:e] = labels
+                        draw[s:e] = raw
+                        sums[i, 1], sums[i, 2] = _checksum(labels), _checksum(raw)
+            f["checksums"] = sums
             f["offsets"] = offsets
             f["counts"] = counts
             strings = h5py.string_dtype()
@@ -304,6 +386,7 @@ def write_cache(
                 "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
             }.items():
                 f.attrs[k] = v
+            f.attrs["index_digest"] = _index_digest(f)
         os.replace(tmp, path)
     finally:
         with contextlib.suppress(FileNotFoundError):
@@ -313,6 +396,73 @@ def write_cache(
 ProgressFactory = Callable[[str, int], Any]
 
 
+def lock_path(path: Path) -> Path:
+    """The lock file that one writer of cache file ``path`` holds (``<cache>.lock``, left in place)."""
+    return path.with_name(path.name + ".lock")
+
+
+@contextlib.contextmanager
+def writer_lock(path: Path) -> Iterator[bool]:
+    """Hold the one-writer lock of cache file ``path``; yields whether another process held it first.
+
+    An OS lock (``flock`` through ``filelock``): the kernel drops it when its holder exits or is
+    killed, so a lock file left behind never blocks a later run. Waiting is said once on stderr.
+    """
+    lock = FileLock(lock_path(path))
+    waited = False
+    try:
+        lock.acquire(blocking=False)
+    except Timeout:
+        waited = True
+        print(
+            f"lidarseg: waiting for another process that is writing {path} (it holds {lock.lock_file}); "
+            "its cache is reused when it is done",
+            file=sys.stderr,
+            flush=True,
+        )
+        lock.acquire()
+    try:
+        yield waited
+    finally:
+        lock.release()
+
+
+def _identity(path: Path) -> tuple[int, int, int] | None:
+    """(inode, size, mtime) of a file, None when absent: tells whether another process replaced it."""
+    try:
+        st = path.stat()
+    except FileNotFoundError:
+        return None
+    return st.st_ino, st.st_size, st.st_mtime_ns
+
+
+def _state(path: Path, refs: list[ScanRef], spec: DatasetSpec) -> CacheState:
+    try:
+        return check_fresh(path, refs, spec.info, spec.read_scan)
+    except StaleSchema as exc:
+        return CacheState(False, f"schema version {exc.version} is not {SCHEMA_VERSION}")
+
+
+def verify_cache(path: Path, info: DatasetInfo, split: str) -> list[str]:
+    """Read a whole cache file and check every checksum: the damaged scans (``"<scan id> (<arrays>)"``).
+
+    DataError when the file or its index is damaged (then no scan can be trusted).
+    """
+    src = CacheSource(path, info, split)
+    try:
+        return src.damage()
+    finally:
+        src.close()
+
+
+def _damage_error(path: Path, damaged: list[str], scans: int) -> DataError:
+    shown = ", ".join(damaged[:5]) + (f" and {len(damaged) - 5} more" if len(damaged) > 5 else "")
+    return DataError(
+        f"cache file {path} is damaged: {len(damaged)} of {scans} scans fail their checksums: {shown}",
+        hint="rebuild it: rerun this `lidarseg prepare` command with --rebuild",
+    )
+
+
 def build_split_cache(
     spec: DatasetSpec,
     cfg: Any,
@@ -320,39 +470,89 @@ def build_split_cache(
     *,
     workers: int = 1,
     rebuild: bool = False,
+    verify: bool = False,
     progress: ProgressFactory | None = None,
     compression: str = DEFAULT_COMPRESSION,
     chunk_rows: int = 0,
     log: Callable[[str], None] | None = None,
 ) -> dict[str, Any]:
-    """Make the cache of one split current: reuse it, or (re)build it resumably. Returns a summary."""
+    """Make the cache of one split current: reuse it, or (re)build it resumably. Returns a summary.
+
+    Building holds :func:`writer_lock`; a run that waited for another one reuses the cache that one
+    wrote when it is fresh. ``verify`` reads the whole cache and checks every checksum: damage is a
+    DataError listing the damaged scans, or with ``rebuild`` is reported (``summary["verify"]``) and
+    rebuilt; the cache this returns is verified too.
+    """
     t0 = time.perf_counter()
     refs = spec.list_scans(cfg, split)
     path = cache_path(spec, cfg, split, refs)
-    info = spec.info
     summary: dict[str, Any] = {"dataset": spec.name, "split": split, "path": str(path), "scans": len(refs)}
-    status = "built"
-    if path.exists() and not rebuild:
+    where = f"{spec.name} {split}"
+    seen = _identity(path)
+    state = _state(path, refs, spec) if seen is not None and not rebuild else None
+    damaged: list[str] = []
+    if verify and seen is not None and (rebuild or (state is not None and state.fresh)):
         try:
-            state = check_fresh(path, refs, info, spec.read_scan)
-        except StaleSchema as exc:
-            state = CacheState(False, f"schema version {exc.version} is not {SCHEMA_VERSION}")
-        if state.fresh:
-            with h5py.File(path, "r") as f:
-                summary["points"] = int(f.attrs["points"])
-            summary.update(
-                status="reused",
-                reason=state.reason,
-                seconds=time.perf_counter() - t0,
-                bytes=path.stat().st_size,
-                resumed_scans=0,
-            )
-            return summary
-        status = "rebuilt"
-        summary["reason"] = state.reason
-        if log:
-            log(f"{spec.name} {split}: rebuilding {path} ({state.reason})")
+            damaged = verify_cache(path, spec.info, split)
+        except DataError as exc:
+            if not rebuild:
+                raise
+            damaged = [f"the whole file ({exc.message})"]
+        if damaged and not rebuild:
+            raise _damage_error(path, damaged, len(refs))
+        if damaged and log:
+            log(f"{where}: {path} is damaged ({len(damaged)} scan(s): {', '.join(damaged[:5])}); rebuilding it")
+
+    def finish(status: str, **extra: Any) -> dict[str, Any]:
+        if verify:
+            checked = verify_cache(path, spec.info, split)
+            if checked:
+                raise _damage_error(path, checked, len(refs))
+            summary["verify"] = {"checked_scans": len(refs), "damaged": damaged, "rebuilt": bool(damaged)}
+            if log and status == "reused":
+                log(f"{where}: verified all {len(refs)} scans of {path}: every checksum matches")
+        with open_checked(path) as f:
+            summary["points"] = int(f.attrs["points"])
+        summary.update(status=status, seconds=time.perf_counter() - t0, bytes=path.stat().st_size, **extra)
+        return summary
+
+    if state is not None and state.fresh:
+        return finish("reused", reason=state.reason, resumed_scans=0)
     path.parent.mkdir(parents=True, exist_ok=True)
+    with writer_lock(path) as waited:
+        now = _identity(path)
+        if now is not None and now != seen:  # another process wrote the cache meanwhile
+            other = _state(path, refs, spec)
+            if other.fresh:
+                return finish("reused", reason="written by another process while this one waited", resumed_scans=0)
+            state = other
+        status = "rebuilt" if now is not None and not rebuild else "built"  # --rebuild reports "built", as before
+        if state is not None:
+            summary["reason"] = state.reason
+            if log and status == "rebuilt":
+                log(f"{where}: rebuilding {path} ({state.reason})")
+        elif waited and log:
+            log(f"{where}: the other process left no fresh cache; building it")
+        resumed = _build(spec, cfg, split, refs, path, workers, progress, compression, chunk_rows, log)
+    return finish(status, resumed_scans=resumed)
+
+
+def _build(
+    spec: DatasetSpec,
+    cfg: Any,
+    split: str,
+    refs: list[ScanRef],
+    path: Path,
+    workers: int,
+    progress: ProgressFactory | None,
+    compression: str,
+    chunk_rows: int,
+    log: Callable[[str], None] | None,
+) -> int:
+    """Write ``path`` from the scans (resuming shards); call with :func:`writer_lock` held. Returns resumed scans."""
+    for stale in path.parent.glob(f".{path.name}.tmp*"):  # temp files of killed writers (the lock says none runs)
+        stale.unlink(missing_ok=True)
+    info = spec.info
     parts = path.with_name(path.name + ".parts")
     parts.mkdir(exist_ok=True)
     map_hash = info.label_map_hash()
@@ -390,14 +590,7 @@ def build_split_cache(
     }  # fmt: skip
     write_cache(path, ordered, parts, attrs, compression=compression, chunk_rows=chunk_rows)
     shutil.rmtree(parts, ignore_errors=True)
-    summary.update(
-        status=status,
-        points=int(sum(m["count"] for m in ordered)),
-        seconds=time.perf_counter() - t0,
-        bytes=path.stat().st_size,
-        resumed_scans=resumed,
-    )
-    return summary
+    return resumed
 
 
 def prepare_splits(
@@ -424,16 +617,22 @@ def prepare_splits(
 
 
 class CacheSource:
-    """Scan items of one split read from its cache file; opens the file lazily, once per process."""
+    """Scan items of one split read from its cache file; opens the file lazily, once per process.
 
-    def __init__(self, path: Path, info: DatasetInfo, split: str) -> None:
+    Every read checks the scan's checksums (:func:`_checksum`) and raises a DataError naming the file
+    and the scan on a mismatch; ``verify=False`` skips that (only the benchmark's side-by-side uses it).
+    """
+
+    def __init__(self, path: Path, info: DatasetInfo, split: str, *, verify: bool = True) -> None:
         self.path = Path(path)
         self.info = info
         self.split = split
+        self.verify = verify
         with open_checked(self.path) as f:
             self.offsets = f["offsets"][()]
             self._ids = [s.decode() if isinstance(s, bytes) else s for s in f["scan_ids"][()]]
             self._paths = [s.decode() if isinstance(s, bytes) else s for s in f["paths"][()]]
+            self._sums = f["checksums"][()]
             self.labelled = bool(f.attrs["labelled"])
         self._pid: int | None = None
         self._h5: h5py.File | None = None
@@ -460,17 +659,55 @@ class CacheSource:
             self._pid = os.getpid()
         return self._dsets
 
+    def _read(self, index: int) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
+        """(points, raw labels, train labels) of scan ``index`` as stored; DataError if the file cannot be read."""
+        points, labels, raw = self._handles()
+        s, e = int(self.offsets[index]), int(self.offsets[index + 1])
+        pts = np.empty((e - s, 4), dtype=np.float32)
+        try:
+            points.read_direct(pts, np.s_[s:e])
+            if raw is None:
+                return pts, None, None
+            return pts, raw[s:e], labels[s:e]
+        except OSError as exc:
+            raise DataError(
+                f"cache file {self.path} is damaged: scan {self._ids[index]} cannot be read ({exc})", hint=REBUILD_HINT
+            ) from None
+
+    def _damaged(self, index: int, pts: np.ndarray, raw: np.ndarray | None, labels: np.ndarray | None) -> list[str]:
+        """The names of the arrays of scan ``index`` whose checksum does not match (empty when intact)."""
+        sums = self._sums[index]
+        bad = [] if np.array_equal(_checksum(pts), sums[0]) else ["points"]
+        if raw is not None and labels is not None:
+            if not np.array_equal(_checksum(labels), sums[1]):
+                bad.append("labels")
+            if not np.array_equal(_checksum(raw), sums[2]):
+                bad.append("raw_labels")
+        return bad
+
     def __getitem__(self, index: int) -> dict[str, Any]:
         if not -len(self) <= index < len(self):
             raise IndexError(index)
         index %= len(self)
-        points, labels, raw = self._handles()
-        s, e = int(self.offsets[index]), int(self.offsets[index + 1])
-        pts = np.empty((e - s, 4), dtype=np.float32)
-        points.read_direct(pts, np.s_[s:e])
-        if raw is None:
-            return make_item(self.info, self._ids[index], self._paths[index], pts, None)
-        return make_item(self.info, self._ids[index], self._paths[index], pts, raw[s:e], labels[s:e])
+        pts, raw, labels = self._read(index)
+        if self.verify and (bad := self._damaged(index, pts, raw, labels)):
+            raise DataError(
+                f"cache file {self.path} is damaged: scan {self._ids[index]} fails its checksum ({', '.join(bad)})",
+                hint=REBUILD_HINT,
+            )
+        return make_item(self.info, self._ids[index], self._paths[index], pts, raw, labels)
+
+    def damage(self) -> list[str]:
+        """Read every scan and check its checksums: ``"<scan id> (<arrays>)"`` for each damaged scan."""
+        found = []
+        for i in range(len(self)):
+            try:
+                bad = self._damaged(i, *self._read(i))
+            except DataError:
+                bad = ["unreadable"]
+            if bad:
+                found.append(f"{self._ids[i]} ({', '.join(bad)})")
+        return found
 
     def __getstate__(self) -> dict[str, Any]:
         state = dict(self.__dict__)

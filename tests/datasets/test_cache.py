@@ -52,7 +52,8 @@ def test_cache_bit_exact_and_reused(kitti_root: Path, tmp_path: Path, capsys: py
     assert split["status"] == "built" and split["scans"] == 3 and split["points"] == 124668 + 124605 + 124478
     path = Path(split["path"])
     assert path.parent.parent == tmp_path / "c" and path.suffix == ".h5"
-    assert sorted(p.name for p in path.parent.iterdir()) == [path.name]  # no temp files or shards left
+    # no temp files or shards left; the writer lock file stays (waiters must share its inode)
+    assert sorted(p.name for p in path.parent.iterdir()) == [path.name, cache.lock_path(path).name]
     with h5py.File(path, "r") as f:
         assert f.attrs["schema_version"] == cache.SCHEMA_VERSION and f.attrs["dataset"] == "semantickitti"
         assert f.attrs["split"] == "train" and f.attrs["toolbox_version"] == __version__
