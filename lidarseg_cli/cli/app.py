@@ -16,9 +16,9 @@ from lidarseg_cli.errors import ExitCode, LidarsegError
 
 EXIT_CODES_HELP = (
     "Exit codes: 0 ok · 2 usage error or capability not built yet · 3 invalid preset/config · "
-    "4 data missing or malformed · 5 backend/device unavailable · 6 plugin failure (a broken plugin that is "
-    "used; any plugin problem with LIDARSEG_STRICT_PLUGINS=1) · 7 another rank of a distributed run failed or "
-    "timed out · 130 interrupted."
+    "4 data missing or malformed · 5 backend/device unavailable · 6 plugin failure (a broken plugin that was "
+    "asked for, or any plugin failure with LIDARSEG_STRICT_PLUGINS=1) · 7 another rank of a distributed run "
+    "failed or timed out · 130 interrupted."
 )
 
 

@@ -5,6 +5,9 @@ An entry point ``NAME = "pkg.module:app"`` in the ``lidarseg.commands`` group na
 entry-point metadata only (name, distribution, its ``Summary``): the plugin module is imported only
 when its command is run, so start-up stays fast and free of torch. A broken command plugin fails
 only its own command (exit code 6); a plugin cannot take the name of a built-in subcommand.
+
+The click classes behind typer live in typer's private ``typer._click``; the overrides below are
+therefore annotated ``Any`` where only those types would fit.
 """
 
 from __future__ import annotations
@@ -76,6 +79,7 @@ class PluginCommand(TyperCommand):
         return cast(TyperCommand | TyperGroup, command)
 
     def make_context(self, info_name: str | None, args: list[str], parent: Any = None, **extra: Any) -> Any:
+        """Load the plugin, then let its own command parse ``args`` (so its options and ``--help`` work)."""
         return self.load().make_context(info_name, args, parent=parent, **extra)
 
 
