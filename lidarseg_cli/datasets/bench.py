@@ -2,12 +2,15 @@
 
 Measures, in a temporary directory: raw read speed of the scans (the floor), ``prepare`` throughput
 per cache layout (none / chunked / lzf / gzip1), cache size vs raw size, random-access read
-throughput from the cache vs raw files + label mapping, and synthetic generation time per scan.
+throughput from the cache vs raw files + label mapping, the cost of the per-scan checksums (the
+default cache read with and without verification, interleaved in one process, ``--repeats`` times:
+medians and min-max), and synthetic generation time per scan.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import platform
@@ -69,7 +72,31 @@ def _random_reads(source: Any, reads: int) -> dict[str, float]:
     return {"scans_per_s": reads / dt, "points_MB_per_s": nbytes / dt / 1e6}
 
 
-def _bench_dataset(name: str, spec: Any, cfg: DatasetConfig, root: Path, workers: int, reads: int) -> dict[str, Any]:
+def _spread(values: list[float]) -> dict[str, Any]:
+    return {"median": float(np.median(values)), "min": min(values), "max": max(values), "runs": values}
+
+
+def _checksum_cost(path: Path, reads: int, repeats: int) -> dict[str, Any]:
+    """Random reads of one cache with and without checksum verification, interleaved (same process, same file)."""
+    sources = {
+        "with": cache.CacheSource(path, INFO, "train"),
+        "without": cache.CacheSource(path, INFO, "train", verify=False),
+    }
+    rates: dict[str, list[float]] = {k: [] for k in sources}
+    for i in range(repeats):
+        for k in sorted(sources, reverse=i % 2 == 1):  # alternate the order: neither side always runs first
+            rates[k].append(_random_reads(sources[k], reads)["scans_per_s"])
+    ratios = [w / wo for w, wo in zip(rates["with"], rates["without"], strict=True)]
+    out: dict[str, Any] = {f"{k}_checksums_scans_per_s": _spread(v) for k, v in rates.items()}
+    out["with_over_without"] = _spread(ratios)
+    with contextlib.suppress(OSError, AttributeError):  # not on every platform
+        out["load_average"] = list(os.getloadavg())
+    return out
+
+
+def _bench_dataset(
+    name: str, spec: Any, cfg: DatasetConfig, root: Path, workers: int, reads: int, repeats: int
+) -> dict[str, Any]:
     out: dict[str, Any] = {"raw_read": _raw_read(root), "layouts": {}}
     for compression, chunk_rows in LAYOUTS:
         cdir = root.parent / f"cache-{name}-{compression}-{chunk_rows}"
@@ -83,6 +110,8 @@ def _bench_dataset(name: str, spec: Any, cfg: DatasetConfig, root: Path, workers
             "size_vs_raw": res["bytes"] / 1e6 / out["raw_read"]["raw_MB"],
             "cache_random_read": _random_reads(src, reads),
         }
+        if (compression, chunk_rows) == (cache.DEFAULT_COMPRESSION, 0):
+            out["checksum_cost"] = _checksum_cost(Path(res["path"]), reads, repeats)
         shutil.rmtree(cdir)
     refs = spec.list_scans(cfg, "train")
     out["raw_random_read_and_map"] = _random_reads(cache.RawSource(spec, refs, "train"), reads)
@@ -91,12 +120,14 @@ def _bench_dataset(name: str, spec: Any, cfg: DatasetConfig, root: Path, workers
 
 def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser = argparse.ArgumentParser(description=__doc__)
-    default_real = Path(__file__).resolve().parents[2] / ".." / "shared" / "data" / "semantickitti"
+    default_real = Path(__file__).resolve().parents[2] / "tests" / "data" / "semantickitti"
     parser.add_argument("--real", type=Path, default=default_real, help="SemanticKITTI root with sequence 00")
     parser.add_argument("--copies", type=int, default=20, help="replicate the real scans this many times")
     parser.add_argument("--synthetic-scans", type=int, default=40)
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--reads", type=int, default=400)
+    parser.add_argument("--repeats", type=int, default=7, help="rounds of the with/without-checksums comparison")
+    parser.add_argument("--real-only", action="store_true", help="skip the synthetic data set")
     args = parser.parse_args(argv)
     result: dict[str, Any] = {
         "machine": f"{platform.machine()} {platform.processor() or ''} {os.cpu_count()} CPUs, {platform.system()}",
@@ -114,7 +145,11 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             root = base / "real" / "kitti"
             n = _replicate(args.real, root, args.copies)
             cfg = DatasetConfig(name="semantickitti", root=str(root), splits={"train": ["00"]})
-            result["real"] = {"scans": n, **_bench_dataset("real", kitti, cfg, root, args.workers, args.reads)}
+            bench = _bench_dataset("real", kitti, cfg, root, args.workers, args.reads, args.repeats)
+            result["real"] = {"scans": n, **bench}
+        if args.real_only:
+            print(json.dumps(result, indent=2))
+            return result
         root = base / "syn" / "synthetic"
         cfg = DatasetConfig(name="synthetic", root=str(root), synthetic=SyntheticConfig(
             train_scans=args.synthetic_scans, val_scans=1, test_scans=0))  # fmt: skip
@@ -124,7 +159,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         result["synthetic"] = {
             "scans": args.synthetic_scans,
             "generate_and_write_scans_per_s": (args.synthetic_scans + 1) / gen,
-            **_bench_dataset("syn", synthetic, cfg, root, args.workers, args.reads),
+            **_bench_dataset("syn", synthetic, cfg, root, args.workers, args.reads, args.repeats),
         }
     print(json.dumps(result, indent=2))
     return result

@@ -23,6 +23,7 @@ scan. numpy/h5py/filelock only.
 from __future__ import annotations
 
 import contextlib
+import functools
 import hashlib
 import io
 import json
@@ -98,27 +99,37 @@ def _stat(ref: ScanRef) -> list[int]:
 # validation of existing files
 
 
-def _checksum(a: np.ndarray) -> np.ndarray:
-    """uint64 [2] of an array's bytes: the sum of its 4 KiB blocks and their position-weighted sum (mod 2^64).
+@functools.lru_cache(maxsize=256)
+def _blocks(n_blocks: int) -> tuple[np.ndarray, np.ndarray]:
+    """(first word of each 4 KiB block, weights 1..n) of an array of ``n_blocks`` blocks (cached: scans repeat)."""
+    return np.arange(0, n_blocks * _BLOCK_WORDS, _BLOCK_WORDS), np.arange(1, n_blocks + 1, dtype=np.uint64)
+
+
+def _checksum(a: np.ndarray) -> list[int]:
+    """[sum, weighted sum] of an array's bytes: its 4 KiB block sums and their position-weighted sum (mod 2^64).
 
     Fletcher's two-sum construction with 4 KiB blocks as its unit, over little-endian 64-bit words:
     one change anywhere changes the first sum, and blocks moved, swapped or overwritten with other data
-    change at least one of them (a false match is about 2^-64 for random damage). It is two memory-bound
-    numpy passes, ~0.05 ms for a 2 MB scan: stdlib ``zlib.crc32`` and HDF5's fletcher32 filter cost
+    change at least one of them (a false match is about 2^-64 for random damage). It is one memory-bound
+    numpy pass, ~0.05 ms for a 2 MB scan: stdlib ``zlib.crc32`` and HDF5's fletcher32 filter cost
     30-50 % of the random-read speed (docs/datasets.md, "Integrity"). Not a defence against tampering.
     """
     data = np.ascontiguousarray(a).reshape(-1).view(np.uint8)
     n = data.size // 8
+    tail = data.size - n * 8  # 1-7 trailing bytes, zero-padded, end the last block (or make one)
+    n_blocks = -(-(n + (tail > 0)) // _BLOCK_WORDS)
+    if n_blocks == 0:
+        return [0, 0]
+    starts, weights = _blocks(n_blocks)
     words = data[: n * 8].view("<u8")
-    blocks = np.add.reduceat(words, np.arange(0, n, _BLOCK_WORDS)) if n else np.zeros(0, np.uint64)
-    if data.size > n * 8:  # the 1-7 trailing bytes, zero-padded, end the last block (or make one)
-        tail = np.uint64(int.from_bytes(data[n * 8 :].tobytes(), "little"))
-        if n % _BLOCK_WORDS:
-            blocks[-1] += tail
+    blocks = np.add.reduceat(words, starts[: -(-n // _BLOCK_WORDS)]) if n else np.zeros(0, np.uint64)
+    if tail:
+        word = np.uint64(int.from_bytes(data[n * 8 :].tobytes(), "little"))
+        if blocks.size == n_blocks:
+            blocks[-1] += word
         else:
-            blocks = np.append(blocks, tail)
-    weights = np.arange(1, blocks.size + 1, dtype=np.uint64)
-    return np.array([np.add.reduce(blocks, dtype=np.uint64), np.dot(blocks, weights)], dtype=np.uint64)
+            blocks = np.append(blocks, word)
+    return [int(np.add.reduce(blocks)), int(np.dot(blocks, weights))]
 
 
 def _plain(value: Any) -> Any:
@@ -632,7 +643,7 @@ class CacheSource:
             self.offsets = f["offsets"][()]
             self._ids = [s.decode() if isinstance(s, bytes) else s for s in f["scan_ids"][()]]
             self._paths = [s.decode() if isinstance(s, bytes) else s for s in f["paths"][()]]
-            self._sums = f["checksums"][()]
+            self._sums = f["checksums"][()].tolist()  # python ints: compared on every read
             self.labelled = bool(f.attrs["labelled"])
         self._pid: int | None = None
         self._h5: h5py.File | None = None
@@ -677,11 +688,11 @@ class CacheSource:
     def _damaged(self, index: int, pts: np.ndarray, raw: np.ndarray | None, labels: np.ndarray | None) -> list[str]:
         """The names of the arrays of scan ``index`` whose checksum does not match (empty when intact)."""
         sums = self._sums[index]
-        bad = [] if np.array_equal(_checksum(pts), sums[0]) else ["points"]
+        bad = [] if _checksum(pts) == sums[0] else ["points"]
         if raw is not None and labels is not None:
-            if not np.array_equal(_checksum(labels), sums[1]):
+            if _checksum(labels) != sums[1]:
                 bad.append("labels")
-            if not np.array_equal(_checksum(raw), sums[2]):
+            if _checksum(raw) != sums[2]:
                 bad.append("raw_labels")
         return bad
 
