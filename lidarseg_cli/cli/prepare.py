@@ -160,8 +160,14 @@ def _run(
 @app.command("semantickitti")
 def semantickitti(
     root: Annotated[
-        Path, typer.Option("--root", "-r", help="SemanticKITTI root: the folder that contains sequences/SS/velodyne.")
-    ],
+        Path | None,
+        typer.Option(
+            "--root",
+            "-r",
+            help="SemanticKITTI root: the folder that contains sequences/SS/velodyne (default: "
+            "$LIDARSEG_DATA/semantickitti, else ./data/semantickitti).",
+        ),
+    ] = None,
     split: Annotated[
         list[str] | None,
         typer.Option(
@@ -196,18 +202,12 @@ def semantickitti(
     from lidarseg_cli.config.schema import DatasetConfig
 
     splits = list(split or [])
-    seqs = list(sequences or [])
-    if seqs and len(seqs) != len(splits):
-        raise UsageError(
-            f"{len(seqs)} --sequences for {len(splits)} --split",
-            hint="give one --sequences per --split, e.g. --split train --sequences 00,01 --split val --sequences 08",
-        )
+    custom = _split_scopes(splits, list(sequences or []), "sequences")
     if labels not in ("labels", "scribbles"):
         raise UsageError(f"--labels must be labels or scribbles, not {labels!r}")
-    custom = {s: [q.strip() for q in seq.split(",") if q.strip()] for s, seq in zip(splits, seqs, strict=True)}
     cfg = DatasetConfig(
         name="semantickitti",
-        root=str(root),
+        root=str(root) if root else None,
         splits=custom,
         labels=labels,  # type: ignore[arg-type]
         cache_dir=str(cache_dir) if cache_dir else None,
@@ -251,8 +251,13 @@ def synthetic(
 
 
 def _split_scopes(splits: list[str], scopes: list[str], what: str) -> dict[str, list[str]]:
-    """``--split S --<what> a,b`` pairs -> {split: [a, b]}; UsageError when the counts differ."""
-    if scopes and len(scopes) != len(splits):
+    """``--split S --<what> a,b`` pairs -> {split: [a, b]}; UsageError when the counts differ.
+
+    ``--split`` without any ``--<what>`` keeps each split's official sequences or scenes (empty result).
+    """
+    if not scopes:
+        return {}
+    if len(scopes) != len(splits):
         raise UsageError(
             f"{len(scopes)} --{what} for {len(splits)} --split",
             hint=f"give one --{what} per --split, e.g. --split train --{what} A,B --split val --{what} C",
@@ -263,8 +268,14 @@ def _split_scopes(splits: list[str], scopes: list[str], what: str) -> dict[str, 
 @app.command("nuscenes")
 def nuscenes(
     root: Annotated[
-        Path, typer.Option("--root", "-r", help="nuScenes dataroot: the folder with samples/, lidarseg/ and v1.0-*/.")
-    ],
+        Path | None,
+        typer.Option(
+            "--root",
+            "-r",
+            help="nuScenes dataroot: the folder with samples/, lidarseg/ and v1.0-*/ (default: "
+            "$LIDARSEG_DATA/nuscenes, else ./data/nuscenes).",
+        ),
+    ] = None,
     version: Annotated[
         str, typer.Option("--version", help="Release folder: v1.0-trainval, v1.0-test or v1.0-mini.")
     ] = "v1.0-trainval",
@@ -301,7 +312,7 @@ def nuscenes(
     splits = list(split or [])
     custom = _split_scopes(splits, list(scenes or []), "scenes")
     cfg = DatasetConfig(
-        name="nuscenes", root=str(root), version=version, splits=custom,
+        name="nuscenes", root=str(root) if root else None, version=version, splits=custom,
         cache_dir=str(cache_dir) if cache_dir else None,
     )  # fmt: skip
     _run("nuscenes", cfg, splits or None, workers, rebuild, compression, as_json, {"version": version})
@@ -310,11 +321,14 @@ def nuscenes(
 @app.command("scribblekitti")
 def scribblekitti(
     root: Annotated[
-        Path,
+        Path | None,
         typer.Option(
-            "--root", "-r", help="SemanticKITTI root whose training sequences also have scribbles/ (ScribbleKITTI)."
+            "--root",
+            "-r",
+            help="SemanticKITTI root whose training sequences also have scribbles/ (ScribbleKITTI; default: "
+            "$LIDARSEG_DATA/scribblekitti, else ./data/scribblekitti).",
         ),
-    ],
+    ] = None,
     split: Annotated[
         list[str] | None,
         typer.Option("--split", "-s", help="Split to cache (repeatable; default: train, val and test)."),
@@ -339,6 +353,9 @@ def scribblekitti(
     splits = list(split or [])
     custom = _split_scopes(splits, list(sequences or []), "sequences")
     cfg = DatasetConfig(
-        name="scribblekitti", root=str(root), splits=custom, cache_dir=str(cache_dir) if cache_dir else None
+        name="scribblekitti",
+        root=str(root) if root else None,
+        splits=custom,
+        cache_dir=str(cache_dir) if cache_dir else None,
     )
     _run("scribblekitti", cfg, splits or None, workers, rebuild, compression, as_json)

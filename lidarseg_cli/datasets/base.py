@@ -25,6 +25,9 @@ IGNORE_INDEX = 255
 API_VERSION = 1
 """Dataset plugin API implemented by this toolbox (``DatasetSpec.api_version``)."""
 
+DATA_ENV = "LIDARSEG_DATA"
+"""Folder holding one sub-folder per data set (``$LIDARSEG_DATA/<name>``), looked at when no root is set."""
+
 
 @dataclass(frozen=True)
 class DatasetInfo:
@@ -127,15 +130,19 @@ class DatasetSpec:
 # SemanticKITTI on-disk format, shared by the synthetic data set
 
 
-def read_kitti_scan(ref: ScanRef) -> Scan:
-    """Read ``.bin`` (float32 x 4) and ``.label`` (uint32) files, validating them; one-line DataError."""
+def read_kitti_scan(ref: ScanRef, *, allow_nonfinite: bool = False) -> Scan:
+    """Read ``.bin`` (float32 x 4) and ``.label`` (uint32) files, validating them; one-line DataError.
+
+    ``allow_nonfinite`` keeps points with NaN/inf values (``infer`` labels them unlabelled) instead of
+    refusing the scan, as preparing and training do.
+    """
     try:
         pbytes = ref.points.read_bytes()
     except FileNotFoundError:
         raise DataError(f"scan file {ref.points} does not exist", hint="rerun `lidarseg prepare`") from None
     except OSError as exc:
         raise DataError(f"cannot read scan file {ref.points}: {exc.strerror}", hint="check permissions") from None
-    return decode_kitti_scan(ref, pbytes, _read_label_bytes(ref))
+    return decode_kitti_scan(ref, pbytes, _read_label_bytes(ref), allow_nonfinite=allow_nonfinite)
 
 
 def _read_label_bytes(ref: ScanRef) -> bytes | None:
@@ -152,8 +159,8 @@ def _read_label_bytes(ref: ScanRef) -> bytes | None:
         raise DataError(f"cannot read label file {ref.label}: {exc.strerror}", hint="check permissions") from None
 
 
-def decode_kitti_scan(ref: ScanRef, pbytes: bytes, lbytes: bytes | None) -> Scan:
-    """Decode and validate the bytes of one scan (size, finiteness, label count)."""
+def decode_kitti_scan(ref: ScanRef, pbytes: bytes, lbytes: bytes | None, *, allow_nonfinite: bool = False) -> Scan:
+    """Decode and validate the bytes of one scan (size, finiteness unless ``allow_nonfinite``, label count)."""
     if len(pbytes) == 0:
         raise DataError(f"scan file {ref.points} is empty (0 points)", hint="remove it or replace it with a valid scan")
     if len(pbytes) % 16:
@@ -163,7 +170,7 @@ def decode_kitti_scan(ref: ScanRef, pbytes: bytes, lbytes: bytes | None) -> Scan
         )
     points = np.frombuffer(pbytes, dtype=np.float32).reshape(-1, 4)
     finite = np.isfinite(points)
-    if not finite.all():
+    if not allow_nonfinite and not finite.all():
         bad = int((~finite.all(axis=1)).sum())
         raise DataError(
             f"scan file {ref.points} has {bad} point(s) with NaN or infinite values",
@@ -217,6 +224,40 @@ def make_item(
         "scan_id": scan_id,
         "path": path,
     }
+
+
+def default_roots(name: str) -> list[tuple[str, Path]]:
+    """Where a data set is looked for when no root is configured, in order: ``$LIDARSEG_DATA/<name>``
+    (when the variable is set), then ``./data/<name>`` (the layout MMDetection3D users already have)."""
+    places: list[tuple[str, Path]] = []
+    env = os.environ.get(DATA_ENV)
+    if env:
+        places.append((f"${DATA_ENV}/{name}", Path(env).expanduser() / name))
+    places.append((f"./data/{name}", Path.cwd() / "data" / name))
+    return places
+
+
+def find_root(cfg: Any, name: str, check: Callable[[Path], Path], obtain: str) -> Path:
+    """The root of data set ``name``: ``cfg.root`` (``--root`` / ``dataset.root``) when set, else the
+    first existing place of :func:`default_roots`; each is validated by ``check``.
+
+    With nothing configured and nothing found: one-line DataError (exit 4) that names every place
+    looked at and ``obtain``, how to get the data (which archives, unpacked where).
+    """
+    if cfg.root is not None:
+        return check(Path(cfg.root))
+    places = default_roots(name)
+    for _, path in places:
+        if path.exists():
+            return check(path)
+    looked = ["--root / dataset.root (not set)"]
+    if not os.environ.get(DATA_ENV):
+        looked.append(f"${DATA_ENV}/{name} (${DATA_ENV} not set)")
+    looked += [f"{label} ({path})" for label, path in places]
+    raise DataError(
+        f"no {name} data found; looked at {', '.join(looked)}",
+        hint=f"{obtain}, or pass --root DIR / set {DATA_ENV}",
+    )
 
 
 def split_sequences(cfg: Any, info: DatasetInfo, split: str) -> list[str]:

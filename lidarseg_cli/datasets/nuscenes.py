@@ -21,7 +21,15 @@ from typing import Any
 
 import numpy as np
 
-from lidarseg_cli.datasets.base import IGNORE_INDEX, DatasetInfo, DatasetSpec, Scan, ScanRef, split_sequences
+from lidarseg_cli.datasets.base import (
+    IGNORE_INDEX,
+    DatasetInfo,
+    DatasetSpec,
+    Scan,
+    ScanRef,
+    find_root,
+    split_sequences,
+)
 from lidarseg_cli.datasets.nuscenes_splits import SCENE_SPLITS, VERSION_SPLITS
 from lidarseg_cli.errors import DataError
 
@@ -124,11 +132,19 @@ def check_root(root: Path, version: str) -> Path:
     )
 
 
+OBTAIN = (
+    "download the release's metadata (e.g. v1.0-trainval_meta.tgz), its LiDAR blobs and "
+    "nuScenes-lidarseg-all-v1.0.tar.bz2 from nuscenes.org and unpack them all into ./data/nuscenes, so that it "
+    "holds samples/LIDAR_TOP, lidarseg/ and v1.0-trainval/"
+)
+"""How to get nuScenes-lidarseg (the hint of the no-data error)."""
+
+
 def resolve_root(cfg: Any) -> Path:
-    """The configured dataroot, validated for ``cfg.version``; nuScenes has no default location."""
-    if cfg.root is None:
-        raise DataError("no nuScenes root configured", hint="pass --root DIR (the folder with samples/ and v1.0-*/)")
-    return check_root(Path(cfg.root), _version(cfg))
+    """``--root`` / ``dataset.root``, else ``$LIDARSEG_DATA/nuscenes``, else ``./data/nuscenes``; validated for
+    ``cfg.version``."""
+    version = _version(cfg)
+    return find_root(cfg, "nuscenes", lambda root: check_root(root, version), OBTAIN)
 
 
 def _version(cfg: Any) -> str:

@@ -11,13 +11,14 @@ numpy/h5py only.
 from __future__ import annotations
 
 import dataclasses
+from pathlib import Path
 from typing import Any
 
 import h5py
 import numpy as np
 
 from lidarseg_cli.datasets import semantickitti
-from lidarseg_cli.datasets.base import DatasetSpec, ScanRef, split_sequences
+from lidarseg_cli.datasets.base import DatasetSpec, ScanRef, find_root, split_sequences
 from lidarseg_cli.errors import DataError
 
 INFO = dataclasses.replace(semantickitti.INFO, name="scribblekitti")
@@ -39,9 +40,21 @@ def split_config(cfg: Any, split: str) -> Any:
     return dataclasses.replace(cfg, labels=labels)
 
 
+OBTAIN = (
+    "unpack SemanticKITTI (data_odometry_velodyne.zip, data_odometry_labels.zip) and the ScribbleKITTI scribbles "
+    "(scribbles.zip) into ./data/scribblekitti, so that it holds sequences/SS/velodyne, labels and scribbles"
+)
+"""How to get ScribbleKITTI (the hint of the no-data error)."""
+
+
+def resolve_root(cfg: Any) -> Path:
+    """``--root`` / ``dataset.root``, else ``$LIDARSEG_DATA/scribblekitti``, else ``./data/scribblekitti``."""
+    return find_root(cfg, "scribblekitti", lambda root: semantickitti.check_root(root, "scribblekitti"), OBTAIN)
+
+
 def list_scans(cfg: Any, split: str) -> list[ScanRef]:
     """The scans of a split; a training split without ``scribbles/`` folders is an error, not unlabelled."""
-    root = semantickitti.resolve_root(cfg)
+    root = resolve_root(cfg)
     scfg = split_config(cfg, split)
     refs = semantickitti.list_kitti_scans(root, split_sequences(cfg, INFO, split), scfg.labels, INFO.name, split)
     if is_scribble_split(split) and refs and refs[0].label is None:
@@ -98,7 +111,7 @@ def prepare(cfg: Any, *, splits: list[str] | None = None, **kw: Any) -> list[dic
 dataset = DatasetSpec(
     name="scribblekitti",
     info=INFO,
-    resolve_root=semantickitti.resolve_root,
+    resolve_root=resolve_root,
     list_scans=list_scans,
     open=open_split,
     prepare=prepare,

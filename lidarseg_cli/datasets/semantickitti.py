@@ -12,7 +12,7 @@ from typing import Any
 
 import numpy as np
 
-from lidarseg_cli.datasets.base import IGNORE_INDEX, DatasetInfo, DatasetSpec, ScanRef, split_sequences
+from lidarseg_cli.datasets.base import IGNORE_INDEX, DatasetInfo, DatasetSpec, ScanRef, find_root, split_sequences
 from lidarseg_cli.errors import DataError
 
 CLASS_NAMES: tuple[str, ...] = (
@@ -97,14 +97,16 @@ def check_root(root: Path, name: str = "semantickitti") -> Path:
     )
 
 
+OBTAIN = (
+    "download data_odometry_velodyne.zip (KITTI Odometry) and data_odometry_labels.zip (semantic-kitti.org) and "
+    "unpack both into ./data/semantickitti, so that it holds sequences/SS/velodyne and sequences/SS/labels"
+)
+"""How to get SemanticKITTI (the hint of the no-data error)."""
+
+
 def resolve_root(cfg: Any) -> Path:
-    """The configured root, validated; SemanticKITTI has no default location."""
-    if cfg.root is None:
-        raise DataError(
-            "no SemanticKITTI root configured",
-            hint="pass --root DIR (the folder that contains sequences/) or set dataset.root",
-        )
-    return check_root(Path(cfg.root))
+    """``--root`` / ``dataset.root``, else ``$LIDARSEG_DATA/semantickitti``, else ``./data/semantickitti``."""
+    return find_root(cfg, "semantickitti", check_root, OBTAIN)
 
 
 def list_kitti_scans(

@@ -23,7 +23,7 @@ from typing import Any
 
 import numpy as np
 
-from lidarseg_cli.datasets.base import DatasetSpec, ScanRef, split_sequences, write_kitti_scan
+from lidarseg_cli.datasets.base import DATA_ENV, DatasetSpec, ScanRef, default_roots, split_sequences, write_kitti_scan
 from lidarseg_cli.datasets.semantickitti import INFO as KITTI_INFO
 from lidarseg_cli.datasets.semantickitti import check_root, list_kitti_scans
 
@@ -435,9 +435,22 @@ def default_root() -> Path:
     return Path(platformdirs.user_data_dir("lidarseg")) / "synthetic"
 
 
+def data_root(cfg: Any) -> Path:
+    """Where the synthetic data set lives (or is generated): ``--root`` / ``dataset.root``; else
+    ``$LIDARSEG_DATA/synthetic`` when that variable is set, ``./data/synthetic`` when it exists, and
+    otherwise the user data dir (:func:`default_root`)."""
+    if cfg.root:
+        return Path(cfg.root).expanduser()
+    places = default_roots("synthetic")
+    existing = [path for _, path in places if path.exists()]
+    if existing:
+        return existing[0]
+    return places[0][1] if os.environ.get(DATA_ENV) else default_root()
+
+
 def resolve_root(cfg: Any) -> Path:
-    """The synthetic data set's root (configured or the default), validated as a SemanticKITTI layout."""
-    return check_root(Path(cfg.root) if cfg.root else default_root(), "synthetic")
+    """The synthetic data set's root (:func:`data_root`), validated as a SemanticKITTI layout."""
+    return check_root(data_root(cfg), "synthetic")
 
 
 def _manifest(cfg: Any) -> dict[str, Any]:
@@ -464,7 +477,7 @@ def ensure_synthetic(cfg: Any, *, workers: int = 1, progress: Callable[[str, int
     written and surplus ones removed; a new seed or generator version rewrites everything. Returns
     the root.
     """
-    root = (Path(cfg.root) if cfg.root else default_root()).expanduser()
+    root = data_root(cfg)
     manifest_path = root / "synthetic.json"
     want = _manifest(cfg)
     have: dict[str, Any] | None = None

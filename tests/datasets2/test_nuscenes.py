@@ -217,3 +217,12 @@ def test_missing_devkit_fails_in_ci_and_skips_locally(monkeypatch: pytest.Monkey
     monkeypatch.delenv("CI")
     with pytest.raises(pytest.skip.Exception, match="unavailable: no network"):
         devkit_unavailable("no network")
+
+
+def test_prepare_mini_val_alone_takes_its_official_scenes(mini, tmp_path: Path) -> None:
+    """``--split mini_val`` without ``--scenes`` caches that split's official scenes (it crashed before)."""
+    proc = run_cli("prepare", "nuscenes", "--root", str(mini.root), "--version", "v1.0-mini", "--split", "mini_val",
+                   "--json", env={"LIDARSEG_CACHE_DIR": str(tmp_path / "cache")})  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    (split,) = json.loads(proc.stdout)["splits"]
+    assert split["split"] == "mini_val" and split["scans"] == 2 * len(SCENE_SPLITS["mini_val"])
