@@ -148,6 +148,7 @@ def preview(
                 "(pass --scan FILE for your own)",
                 highlight=False,
                 markup=False,
+                soft_wrap=True,
             )
         else:
             first, second, first_id, second_id = pair

@@ -91,6 +91,14 @@ def infer(
     ] = None,
     render: Annotated[Path | None, typer.Option("--render", help="Write a bird's-eye-view PNG per scan here.")] = None,
     tta: Annotated[bool, typer.Option("--tta", help="Test-time augmentation as configured in the preset.")] = False,
+    strict: Annotated[
+        bool,
+        typer.Option(
+            "--strict",
+            help="Refuse a scan with NaN or infinite coordinates (exit 4) instead of labelling those points 0 "
+            "(unlabelled; 255 with --format npy), as organised driver clouds with missing returns need.",
+        ),
+    ] = False,
     overrides: SetOption = None,
     amp: Annotated[bool, typer.Option("--amp/--no-amp", help="Run inference under autocast.")] = False,
     backend: BackendOption = None,
@@ -116,7 +124,11 @@ def infer(
     key-frame LIDAR_TOP scan of the eval set and writes OUT/lidarseg/<eval set>/<token>_lidarseg.bin and
     OUT/<eval set>/submission.json, ready for the devkit's validate_submission.
 
-    Never writes into a data set: an --out inside one is refused.
+    Points with NaN or infinite coordinates (missing returns) get label 0, unlabelled (255 in npy),
+    with a count on stderr; --strict refuses such scans instead.
+
+    Never replaces an input, nor an existing file that is not an earlier prediction of lidarseg (the
+    files each run writes are listed in the folder's .lidarseg-predictions.json).
     """
     if fmt not in FORMATS:
         raise UsageError(f"--format {fmt!r} is not supported", hint=f"use one of: {', '.join(FORMATS)}")
@@ -133,7 +145,11 @@ def infer(
     from lidarseg_cli.io.sensors import parse_sensor
 
     spec = parse_sensor(sensor) if sensor is not None else None
-    run = _Run(checkpoint, list(overrides or []), backend, device, amp, tta)
+    from lidarseg_cli.engine.predictions import check_output_folder
+
+    check_output_folder(out)
+    check_output_folder(render, "--render")
+    run = _Run(checkpoint, list(overrides or []), backend, device, amp, tta, strict)
     if submission == "nuscenes":
         from lidarseg_cli.datasets.submissions import EVAL_SETS
 
@@ -165,6 +181,7 @@ class _Run:
     device: str
     amp: bool
     tta: bool
+    strict: bool = False
 
     def restore(self) -> Restored:
         from lidarseg_cli.engine.restore import restore
@@ -194,6 +211,8 @@ def _predict_files(
         encode_labels,
         expand_inputs,
         prediction_path,
+        record_outputs,
+        refuse_overwrites,
         render_bev,
         write_atomic,
         write_submission,
@@ -202,18 +221,15 @@ def _predict_files(
     scans = expand_inputs(inputs)
     targets = [prediction_path(out, s, fmt) for s in scans]
     check_targets(scans, targets)
-    # data sets (sequence roots, data sets that hold custom files) and the folders of loose .bin scans
-    data_roots = sorted({s.dataset_root for s in scans if s.dataset_root and (s.custom or s.sequence is not None)})
-    loose_dirs = sorted({s.dataset_root for s in scans if s.dataset_root and not s.custom and s.sequence is None})
-    _refuse_outputs(scans, targets, out, render, data_roots, loose_dirs)
+    renders = [] if render is None else [render / _render_name(s) for s in scans]
+    zip_target = [] if submission is None else [(out or Path("predictions")) / "submission.zip"]
+    refuse_overwrites([*targets, *renders, *zip_target])
     if submission is not None and not any(s.sequence is not None for s in scans):
         raise UsageError("a submission needs sequence inputs (…/sequences/SS)", hint="pass sequence folders")
-    clouds = _check_clouds(scans)
+    clouds = _check_clouds(scans, run.strict)
 
     log = stderr()
     restored = run.restore()
-    if restored.config.dataset.root:
-        _refuse_outputs(scans, targets, out, render, [Path(restored.config.dataset.root)], [])
     labels = restored.labels
     if fmt == "label" and labels.train_to_raw is None:
         raise UsageError(f"data set {labels.name!r} has no raw-id inverse map", hint="use --format npy")
@@ -225,24 +241,29 @@ def _predict_files(
     tta_stats: dict[str, Any] = {}
     outputs: list[dict[str, Any]] = []
     label_files: list[tuple[str, str, Path]] = []
-    total_points = 0
+    total_points = nonfinite_points = nonfinite_scans = 0
+    record_outputs([*targets, *renders, *zip_target])
     started = time.perf_counter()
     for i, (scan, target) in enumerate(zip(scans, targets, strict=True)):
         entry: dict[str, Any] = {"scan": scan.scan_id, "input": str(scan.path), "format": scan.format}
         if scan.custom:
-            cloud = clouds.pop(i) if i in clouds else _read_cloud(scan)
+            cloud = clouds.pop(i) if i in clouds else _read_cloud(scan, run.strict)
             points = cloud.points
             entry.update(intensity_field=cloud.intensity_field, intensity_scale=cloud.intensity_scale)
         else:
-            points = read_kitti_scan(ScanRef(scan.scan_id, scan.path, None)).points
-        pred = _predict(restored, points, scan.scan_id, str(scan.path), run.amp, tta_cfg, tta_stats)
+            points = read_kitti_scan(ScanRef(scan.scan_id, scan.path, None), allow_nonfinite=not run.strict).points
+        pred, skipped = _predict_finite(restored, points, scan.scan_id, str(scan.path), run.amp, tta_cfg, tta_stats)
+        if skipped:
+            entry["nonfinite_points"] = skipped
+            nonfinite_points += skipped
+            nonfinite_scans += 1
         data = encode_labels(pred, fmt, labels.train_to_raw or (), labels.num_classes, labels.ignore_index)
         write_atomic(target, data)
         if fmt == "label" and scan.sequence is not None:
             label_files.append((scan.sequence, scan.frame, target))
         if render is not None:
-            name = f"{scan.sequence}_{scan.frame}.png" if scan.sequence is not None else f"{scan.frame}.png"
-            render_bev(points, pred, labels.palette or (), render / name)
+            keep = pred >= 0
+            render_bev(points[keep], pred[keep], labels.palette or (), renders[i])
         total_points += int(pred.shape[0])
         outputs.append({**entry, "output": str(target), "points": int(pred.shape[0])})
         _progress(log, as_json, i + 1, len(scans), scan.scan_id, int(pred.shape[0]), started)
@@ -253,6 +274,13 @@ def _predict_files(
         skipped = sum(1 for s in scans if s.sequence is None)
         if skipped:
             log.print(f"warning: {skipped} loose scan(s) are not part of the submission", highlight=False)
+    if nonfinite_points:
+        log.print(
+            f"{nonfinite_points} point(s) with NaN or infinite coordinates in {nonfinite_scans} of {len(scans)} "
+            "scan(s) got label 0 (unlabelled); --strict refuses such scans",
+            highlight=False,
+            soft_wrap=True,
+        )
     rate = len(scans) / seconds if seconds > 0 else float("inf")
     shown = out if out is not None else ("next to the inputs" if all(s.custom for s in scans) else Path("predictions"))
     log.print(f"{len(scans)} scans in {seconds:.2f}s ({rate:.2f} scans/s) → {shown}", highlight=False)
@@ -269,37 +297,21 @@ def _predict_files(
         )
 
 
-def _refuse_outputs(
-    scans: list[ScanInput],
-    targets: list[Path],
-    out: Path | None,
-    render: Path | None,
-    data_roots: list[Path],
-    loose_dirs: list[Path],
-) -> None:
-    """No prediction, folder or render inside a data set (nor in the folder of a loose ``.bin`` scan)."""
-    from lidarseg_cli.engine.predictions import refuse_inside
-
-    if out is not None or any(not s.custom for s in scans):
-        refuse_inside(out or Path("predictions"), [*data_roots, *loose_dirs])
-    if out is None:
-        for scan, target in zip(scans, targets, strict=True):
-            if scan.custom:
-                refuse_inside(target.parent, data_roots, what=f"the labels of {scan.path} would go to")
-    if render is not None:
-        refuse_inside(render, [*data_roots, *loose_dirs], what="--render")
+def _render_name(scan: ScanInput) -> str:
+    """File name of a scan's BEV render."""
+    return f"{scan.sequence}_{scan.frame}.png" if scan.sequence is not None else f"{scan.frame}.png"
 
 
-def _read_cloud(scan: ScanInput) -> PointCloud:
+def _read_cloud(scan: ScanInput, strict: bool) -> PointCloud:
     from lidarseg_cli.io.pointclouds import read_pointcloud
 
-    cloud = read_pointcloud(scan.path)
+    cloud = read_pointcloud(scan.path, allow_nonfinite=not strict)
     if len(cloud) == 0:
         raise DataError(f"point cloud {scan.path} has no points", hint="remove it from the inputs")
     return cloud
 
 
-def _check_clouds(scans: list[ScanInput]) -> dict[int, PointCloud]:
+def _check_clouds(scans: list[ScanInput], strict: bool) -> dict[int, PointCloud]:
     """Decode every custom point cloud before anything is written (one-line DataError, exit 4).
 
     Returns the decoded clouds by input position, as many as fit in :data:`KEEP_POINTS` (the rest are
@@ -309,7 +321,7 @@ def _check_clouds(scans: list[ScanInput]) -> dict[int, PointCloud]:
     budget = KEEP_POINTS
     for i, scan in enumerate(scans):
         if scan.custom:
-            cloud = _read_cloud(scan)
+            cloud = _read_cloud(scan, strict)
             if len(cloud) <= budget:
                 kept[i] = cloud
                 budget -= len(cloud)
@@ -482,6 +494,32 @@ def _predict(
 
     batch = collate([{"points": points, "labels": None, "scan_id": scan_id, "path": path}])
     return predict(restored.model, batch, restored.device, amp, tta_cfg, tta_stats, limits=restored.config.eval).numpy()
+
+
+def _predict_finite(
+    restored: Restored,
+    points: np.ndarray,
+    scan_id: str,
+    path: str,
+    amp: bool,
+    tta_cfg: Any,
+    tta_stats: dict[str, Any],
+) -> tuple[np.ndarray, int]:
+    """Predictions of every point (-1 for points with non-finite coordinates, which the model never sees;
+    written as 0, unlabelled) and the number of such points."""
+    import numpy as np
+
+    from lidarseg_cli.engine.predictions import finite_rows
+
+    finite = finite_rows(points)
+    if finite is None:
+        return _predict(restored, points, scan_id, path, amp, tta_cfg, tta_stats), 0
+    pred = np.full(points.shape[0], -1, dtype=np.int64)
+    clean = np.ascontiguousarray(points[finite])
+    clean[:, 3] = np.where(np.isfinite(clean[:, 3]), clean[:, 3], 0.0)
+    if clean.shape[0]:
+        pred[finite] = _predict(restored, clean, scan_id, path, amp, tta_cfg, tta_stats)
+    return pred, int((~finite).sum())
 
 
 def _progress(log: Console, as_json: bool, i: int, n: int, scan_id: str, points: int, started: float) -> None:

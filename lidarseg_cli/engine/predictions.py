@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import io
+import json
 import os
 import zipfile
 from dataclasses import dataclass
@@ -24,15 +25,11 @@ class ScanInput:
 
     ``format`` is :data:`KITTI` for ``.bin`` scans, else the :func:`~lidarseg_cli.io.read_pointcloud`
     format (``pcd``, ``ply``, ``npy``, ``npz``, ``las``, ``bin`` for nuScenes ``*.pcd.bin``).
-    ``dataset_root`` is the data set never written into (for a loose ``.bin``, its folder); for a
-    custom point cloud, the data set it lies in (:func:`dataset_root_of`) or None (a user folder, where
-    its labels may go next to it).
     """
 
     path: Path
     sequence: str | None
     frame: str
-    dataset_root: Path | None
     format: str = KITTI
 
     @property
@@ -45,44 +42,28 @@ class ScanInput:
         return self.format != KITTI
 
 
-def _sequence_of(bin_path: Path) -> tuple[str, Path] | None:
-    """``(SS, ROOT)`` for ``ROOT/sequences/SS/velodyne/NNNNNN.bin``."""
+def _sequence_of(bin_path: Path) -> str | None:
+    """``SS`` for ``ROOT/sequences/SS/velodyne/NNNNNN.bin``."""
     velodyne = bin_path.parent
     seq = velodyne.parent
     if velodyne.name == "velodyne" and seq.parent.name == "sequences":
-        return seq.name, seq.parent.parent
-    return None
-
-
-def dataset_root_of(path: Path) -> Path | None:
-    """The data set a custom file lies in: a SemanticKITTI root (``ROOT/sequences/SS/velodyne/``) or a
-    nuScenes dataroot (a folder with ``samples/`` and a ``v1.0-*/`` table folder); None for user folders."""
-    p = path.expanduser().resolve()
-    seq = _sequence_of(p)
-    if seq is not None:
-        return seq[1]
-    for folder in p.parents:
-        if (folder / "samples").is_dir() and any(q.is_dir() for q in folder.glob("v1.0-*")):
-            return folder
+        return seq.name
     return None
 
 
 def _file_input(item: Path) -> ScanInput:
     name = item.name.lower()
     if name.endswith(".pcd.bin"):  # nuScenes float32 x 5, read (and its intensity scaled) by read_pointcloud
-        return ScanInput(item, None, item.name[: -len(".pcd.bin")], dataset_root_of(item), "bin")
+        return ScanInput(item, None, item.name[: -len(".pcd.bin")], "bin")
     if item.suffix.lower() == ".bin":
-        seq = _sequence_of(item.resolve())
-        if seq is not None:
-            return ScanInput(item, seq[0], item.stem, seq[1])
-        return ScanInput(item, None, item.stem, item.resolve().parent)
+        return ScanInput(item, _sequence_of(item.resolve()), item.stem)
     fmt = POINTCLOUD_FORMATS.get(item.suffix.lower())
     if fmt is None:
         raise UsageError(
             f"input {item} is not a supported scan or point-cloud file (suffix {item.suffix or 'none'})",
             hint=f"pass {', '.join(sorted(POINTCLOUD_FORMATS))} files or SemanticKITTI sequences/SS folders",
         )
-    return ScanInput(item, None, item.stem, dataset_root_of(item), fmt)
+    return ScanInput(item, None, item.stem, fmt)
 
 
 def expand_inputs(inputs: list[Path]) -> list[ScanInput]:
@@ -105,8 +86,7 @@ def expand_inputs(inputs: list[Path]) -> list[ScanInput]:
                 files = sorted((seq_dir / "velodyne").glob("*.bin"))
                 if not files:
                     raise DataError(f"sequence folder {seq_dir} has no velodyne/*.bin scans")
-                root = seq_dir.resolve().parent.parent
-                scans.extend(ScanInput(f, seq_dir.name, f.stem, root) for f in files)
+                scans.extend(ScanInput(f, seq_dir.name, f.stem) for f in files)
         else:
             raise UsageError(f"input {item} does not exist", hint="check the path")
     if not scans:
@@ -160,6 +140,68 @@ def check_targets(scans: list[ScanInput], targets: list[Path]) -> None:
                 hint="give the inputs distinct names, or predict them in separate runs with different --out",
             )
         seen[key] = scan.path
+
+
+PREDICTIONS_MANIFEST = ".lidarseg-predictions.json"
+"""Per output folder: the names of the files ``lidarseg infer`` wrote there (earlier predictions it may replace)."""
+
+
+def check_output_folder(folder: Path | None, what: str = "--out") -> None:
+    """UsageError (exit 2) when ``folder`` is, or lies below, an existing file rather than a folder."""
+    if folder is None:
+        return
+    for path in (folder, *folder.parents):
+        if path.exists():
+            if not path.is_dir():
+                where = "is a file" if path == folder else f"lies below the file {path}"
+                raise UsageError(f"{what} {folder} {where}, not a folder", hint=f"pass a folder to {what}")
+            return
+
+
+def _written_here(folder: Path) -> set[str]:
+    try:
+        names = json.loads((folder / PREDICTIONS_MANIFEST).read_text())["files"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return set()
+    return {str(n) for n in names} if isinstance(names, list) else set()
+
+
+def refuse_overwrites(targets: list[Path]) -> None:
+    """UsageError when an output would replace an existing file that is not an earlier prediction.
+
+    Earlier predictions are the files a previous ``infer`` recorded in its folder's
+    :data:`PREDICTIONS_MANIFEST`; anything else (ground-truth labels beside the scans, the user's own
+    files) is never replaced. Inputs are guarded by :func:`check_targets`.
+    """
+    known: dict[Path, set[str]] = {}
+    for target in targets:
+        if not (target.exists() or target.is_symlink()):
+            continue
+        folder = target.parent.resolve()
+        if folder not in known:
+            known[folder] = _written_here(folder)
+        if target.name not in known[folder]:
+            raise UsageError(
+                f"{target} exists and is not an earlier lidarseg prediction; refusing to replace it",
+                hint="move it away, or pass another --out folder",
+            )
+
+
+def record_outputs(targets: list[Path]) -> None:
+    """Add ``targets`` to their folders' manifests (before they are written, so a killed run can rerun)."""
+    by_folder: dict[Path, set[str]] = {}
+    for target in targets:
+        by_folder.setdefault(target.parent, set()).add(target.name)
+    for folder, names in by_folder.items():
+        folder.mkdir(parents=True, exist_ok=True)
+        files = sorted(_written_here(folder) | names)
+        write_atomic(folder / PREDICTIONS_MANIFEST, json.dumps({"files": files}, indent=0).encode())
+
+
+def finite_rows(points: np.ndarray) -> np.ndarray | None:
+    """Mask of the points with finite coordinates, or None when all are (the common case)."""
+    finite = np.isfinite(points[:, :3]).all(axis=1)
+    return None if finite.all() else finite
 
 
 def encode_labels(pred: np.ndarray, fmt: str, train_to_raw: tuple[int, ...], num_classes: int, ignore: int) -> bytes:

@@ -2,8 +2,9 @@
 
 Every reader yields named columns; :func:`to_points` maps them to float32 ``x, y, z, intensity``:
 
-- ``x``, ``y``, ``z``: required (case-insensitive); non-finite coordinates are an error (labels must
-  stay aligned with the file's points, so nothing is dropped silently).
+- ``x``, ``y``, ``z``: required (case-insensitive); non-finite coordinates are an error, or, with
+  ``allow_nonfinite``, kept in place (labels must stay aligned with the file's points, so nothing is
+  ever dropped: ``infer`` labels such points unlabelled).
 - intensity: the first column named ``intensity``, ``reflectance``, ``remission``, ``reflectivity``,
   ``intensities`` or ``i`` (case-insensitive); absent -> 0.
 - intensity scale (the models are trained on [0, 1]): values all within [0, 1] are kept; otherwise
@@ -69,8 +70,12 @@ def file_format(path: str | os.PathLike[str]) -> str:
     return fmt
 
 
-def read_pointcloud(path: str | os.PathLike[str]) -> PointCloud:
-    """Read any supported file into a :class:`PointCloud` (field mapping and intensity rule in the module doc)."""
+def read_pointcloud(path: str | os.PathLike[str], *, allow_nonfinite: bool = False) -> PointCloud:
+    """Read any supported file into a :class:`PointCloud` (field mapping and intensity rule in the module doc).
+
+    ``allow_nonfinite`` keeps points with NaN/inf coordinates (the missing returns of an organised
+    cloud) in place instead of refusing the file; their intensity is 0.
+    """
     p = Path(path)
     fmt = file_format(p)
     if fmt == "las":
@@ -84,7 +89,7 @@ def read_pointcloud(path: str | os.PathLike[str]) -> PointCloud:
             raise DataError(f"cannot read point cloud {p}: {exc.strerror}", hint="check permissions") from None
         reader = {"pcd": _read_pcd, "ply": _read_ply, "npy": _read_npy, "npz": _read_npz, "bin": _read_bin}[fmt]
         columns = reader(p, data)
-    return to_points(columns, p, fmt)
+    return to_points(columns, p, fmt, allow_nonfinite=allow_nonfinite)
 
 
 def normalize_intensity(values: np.ndarray) -> tuple[np.ndarray, float]:
@@ -96,7 +101,7 @@ def normalize_intensity(values: np.ndarray) -> tuple[np.ndarray, float]:
     return np.clip(v * scale, 0.0, 1.0).astype(np.float32), scale
 
 
-def to_points(columns: dict[str, np.ndarray], path: Path, fmt: str) -> PointCloud:
+def to_points(columns: dict[str, np.ndarray], path: Path, fmt: str, *, allow_nonfinite: bool = False) -> PointCloud:
     """Named columns -> :class:`PointCloud`: pick x, y, z and an intensity alias, check and scale them."""
     lower: dict[str, str] = {}
     for name in columns:
@@ -114,7 +119,7 @@ def to_points(columns: dict[str, np.ndarray], path: Path, fmt: str) -> PointClou
     for k, a in enumerate(xyz):
         points[:, k] = a
     bad = ~np.isfinite(points[:, :3]).all(axis=1)
-    if bad.any():
+    if bad.any() and not allow_nonfinite:
         raise _fail(
             path,
             f"has {int(bad.sum())} point(s) with NaN or infinite coordinates",
@@ -124,7 +129,7 @@ def to_points(columns: dict[str, np.ndarray], path: Path, fmt: str) -> PointClou
     if ifield is not None:
         raw = np.asarray(columns[ifield], dtype=np.float64)
         raw = raw.reshape(n, -1)[:, 0] if n else raw.reshape(0)  # first value of a COUNT > 1 field
-        raw = np.where(np.isfinite(raw), raw, 0.0)
+        raw = np.where(np.isfinite(raw) & ~bad, raw, 0.0)
         points[:, 3], scale = normalize_intensity(raw)
     return PointCloud(path, fmt, points, tuple(columns), ifield, scale)
 

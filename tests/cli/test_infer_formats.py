@@ -17,11 +17,11 @@ import numpy as np
 import pytest
 import torch
 from datasets2.pc_writers import write_las, write_pcd, write_ply
-from test_train_eval_infer import DATA, SEQ, data_overrides, run_json
+from test_train_eval_infer import SEQ, data_overrides, run_json
 
 from lidarseg_cli.cli.app import main
 from lidarseg_cli.datasets.semantickitti import INFO
-from lidarseg_cli.engine.predictions import to_raw_labels
+from lidarseg_cli.engine.predictions import PREDICTIONS_MANIFEST, to_raw_labels
 
 
 @pytest.fixture(scope="module")
@@ -120,7 +120,8 @@ def test_labels_next_to_the_inputs(ckpt: Path, cloud: np.ndarray, tmp_path: Path
     run_json(capsys, ["infer", "-c", str(ckpt), str(folder / "a.pcd"), "--format", "npy", "--device", "cpu"])
     ids = np.load(folder / "a.labels.npy")
     np.testing.assert_array_equal(to_raw_labels(ids, tuple(INFO.train_to_raw.tolist())), raw)
-    assert _files(folder) == {"a.pcd", "b.ply", "a.label", "b.label", "a.labels.npy"}
+    assert _files(folder) == {"a.pcd", "b.ply", "a.label", "b.label", "a.labels.npy", PREDICTIONS_MANIFEST}
+    assert json.loads((folder / PREDICTIONS_MANIFEST).read_text()) == {"files": ["a.label", "a.labels.npy", "b.label"]}
 
 
 def test_malformed_files_stop_the_run_before_anything_is_written(
@@ -157,6 +158,8 @@ def test_malformed_files_stop_the_run_before_anything_is_written(
     before = _files(folder)
     for name, message in cases.items():
         args = ["infer", "-c", str(ckpt), str(folder / "good.pcd"), str(folder / name), "--device", "cpu"]
+        if name == "nan.npy":  # without --strict its NaN point is labelled 0 (test_missing_returns_...)
+            args.append("--strict")
         err = _one_error(capsys, args, 4)
         assert message in err and name in err, err
         err = _one_error(capsys, [*args, "-o", str(tmp_path / "out"), "--format", "npy"], 4)
@@ -177,18 +180,23 @@ def test_usage_errors_and_refusals(ckpt: Path, cloud: np.ndarray, tmp_path: Path
     err = _one_error(capsys, [*c, str(folder / "c.npy"), str(folder / "c.labels.npy"), "--format", "npy"], 2)
     assert "would overwrite the input" in err
     assert "not a supported scan or point-cloud file" in _one_error(capsys, [*c, str(folder / "x.xyz")], 2)
-    # never into a data set: the checkpoint's SemanticKITTI root, or a nuScenes dataroot holding the input
-    assert "refusing to write into your data" in _one_error(capsys, [*c, str(folder / "a.pcd"), "-o", str(DATA)], 2)
+    # an output never replaces a file that is not an earlier prediction, e.g. ground truth beside the cloud
+    truth = folder / "a.label"
+    truth.write_bytes(b"ground truth")
+    err = _one_error(capsys, [*c, str(folder / "a.pcd")], 2)
+    assert "a.label exists and is not an earlier lidarseg prediction" in err and truth.read_bytes() == b"ground truth"
+    # --out naming a file, or a path below one, is a usage error (it was a traceback)
+    assert "is a file, not a folder" in _one_error(capsys, [*c, str(folder / "a.pcd"), "-o", str(truth)], 2)
+    assert "lies below the file" in _one_error(capsys, [*c, str(folder / "a.pcd"), "-o", str(truth / "x")], 2)
     nus = tmp_path / "nuscenes"
     (nus / "v1.0-mini").mkdir(parents=True)
     (nus / "samples" / "LIDAR_TOP").mkdir(parents=True)
     scan = nus / "samples" / "LIDAR_TOP" / "s.pcd.bin"
     np.concatenate([cloud, np.zeros((len(cloud), 1), np.float32)], axis=1).tofile(scan)
-    assert "refusing to write into your data" in _one_error(capsys, [*c, str(scan)], 2)
-    assert "refusing" in _one_error(capsys, [*c, str(scan), "-o", str(nus / "preds")], 2)
-    assert not (nus / "samples" / "LIDAR_TOP" / "s.label").exists() and not (nus / "preds").exists()
-    res = run_json(capsys, [*c, str(scan), "-o", str(tmp_path / "p"), "--device", "cpu"])
-    assert res["outputs"][0]["output"] == str(tmp_path / "p" / "s.label")
+    res = run_json(capsys, [*c, str(scan), "-o", str(nus / "preds"), "--device", "cpu"])  # a new folder: fine
+    assert res["outputs"][0]["output"] == str(nus / "preds" / "s.label")
+    res = run_json(capsys, [*c, str(scan), "-o", str(nus / "preds"), "--device", "cpu"])  # an earlier prediction
+    assert res["outputs"][0]["output"] == str(nus / "preds" / "s.label")
     assert "only apply to --submission nuscenes" in _one_error(capsys, [*c, str(scan), "--eval-set", "val"], 2)
     assert "takes no input paths" in _one_error(capsys, [*c, str(scan), "--submission", "nuscenes"], 2)
     assert "needs --eval-set" in _one_error(capsys, [*c, "--submission", "nuscenes"], 2)
@@ -292,3 +300,35 @@ def test_sensor_sets_the_range_image_of_range_view_models(
     low = trained_geometry["fov_down"]
     err = _one_error(capsys, [*base, "--sensor", f"fov_up={low - 5}"], 3)  # below the trained fov_down
     assert f"fov_up ({low - 5}) must be above fov_down ({low})" in err
+
+
+def test_missing_returns_get_label_0_and_strict_refuses(ckpt: Path, cloud: np.ndarray, tmp_path: Path) -> None:
+    """An organised driver cloud (``is_dense = False``): NaN / inf rows for missing returns."""
+    pts = cloud.copy()
+    missing = np.zeros(len(pts), dtype=bool)
+    missing[::7] = True
+    pts[missing, :3] = np.nan
+    pts[3, 0] = np.inf
+    missing[3] = True
+    folder = tmp_path / "driver"
+    folder.mkdir()
+    write_pcd(folder / "organised.pcd", pts, "binary")
+    write_pcd(folder / "dense.pcd", cloud, "binary")
+    run = ["-m", "lidarseg_cli", "infer", "-c", str(ckpt), "--device", "cpu"]
+    proc = subprocess.run([sys.executable, *run, str(folder / "organised.pcd"), str(folder / "dense.pcd"), "--json"],
+                          capture_output=True, text=True)  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    note = [line for line in proc.stderr.splitlines() if "NaN or infinite" in line]
+    assert note == [f"{int(missing.sum())} point(s) with NaN or infinite coordinates in 1 of 2 scan(s) got label 0 "
+                    "(unlabelled); --strict refuses such scans"]  # fmt: skip
+    outputs = {Path(o["input"]).name: o for o in json.loads(proc.stdout)["outputs"]}
+    assert outputs["organised.pcd"]["nonfinite_points"] == int(missing.sum())
+    assert "nonfinite_points" not in outputs["dense.pcd"]
+    raw = np.fromfile(folder / "organised.label", dtype=np.uint32)
+    dense = np.fromfile(folder / "dense.label", dtype=np.uint32)
+    assert raw.size == len(pts) and (raw[missing] == 0).all() and (raw[~missing] > 0).all()
+    assert (dense > 0).all()
+    strict = subprocess.run([sys.executable, *run, str(folder / "organised.pcd"), "--strict"], capture_output=True,
+                            text=True)  # fmt: skip
+    assert strict.returncode == 4 and "NaN or infinite coordinates" in strict.stderr
+    assert len(strict.stderr.strip().splitlines()) == 1

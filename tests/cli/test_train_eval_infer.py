@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -153,9 +154,13 @@ def test_infer_formats_submission_render_and_refusals(
     ids = np.load(tmp_path / "npy" / "scan.npy")
     assert ids.dtype == np.uint8 and ids.size == bins[2].stat().st_size // 16 and ids.max() < 19
 
-    assert main(["infer", "-c", ckpt, str(SEQ), "-o", str(DATA)]) == 2  # never write into the data set
-    assert main(["infer", "-c", ckpt, str(SEQ), "-o", str(SEQ / "predictions")]) == 2
-    assert not (SEQ / "predictions").exists()
+    # predictions may go into (a copy of) the data set, in the official layout, beside its untouched labels
+    copy = tmp_path / "kitti"
+    shutil.copytree(SEQ, copy / "sequences" / "00")
+    res = run_json(capsys, ["infer", "-c", ckpt, str(copy / "sequences" / "00"), "-o", str(copy), "--device", "cpu"])
+    assert res["outputs"][0]["output"] == str(copy / "sequences" / "00" / "predictions" / "000000.label")
+    for truth in sorted((copy / "sequences" / "00" / "labels").iterdir()):
+        assert truth.read_bytes() == (SEQ / "labels" / truth.name).read_bytes()
 
 
 def test_tta_through_eval_and_infer(trained: dict, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

@@ -218,22 +218,17 @@ def test_bad_checkpoints(
 
 
 # -- work and output directories -------------------------------------------------------------------
-def test_out_inside_the_dataset_root_is_refused(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+def test_out_that_would_replace_ground_truth_is_refused(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     path = tmp_path / "m.pt"
     ckpt.save_checkpoint(_payload(), path)
-    code, err = run_cli(
-        capsys,
-        [
-            "infer",
-            "--checkpoint",
-            str(path),
-            str(KITTI / "sequences" / "00"),
-            "--out",
-            str(KITTI / "sequences" / "00" / "preds"),
-        ],
-    )
-    assert code == 2 and "refusing to write into your data" in one_error_line(err)
-    assert not (KITTI / "sequences" / "00" / "preds").exists()
+    scans = tmp_path / "scans"
+    scans.mkdir()
+    shutil.copy(KITTI / "sequences" / "00" / "velodyne" / "000000.bin", scans / "000000.bin")
+    shutil.copy(KITTI / "sequences" / "00" / "labels" / "000000.label", scans / "000000.label")  # ground truth
+    before = snapshot(scans)
+    code, err = run_cli(capsys, ["infer", "--checkpoint", str(path), str(scans / "000000.bin"), "--out", str(scans)])
+    assert code == 2 and "is not an earlier lidarseg prediction; refusing to replace it" in one_error_line(err)
+    assert snapshot(scans) == before
 
 
 def test_work_dir_inside_the_dataset_root_or_a_file_is_refused(
