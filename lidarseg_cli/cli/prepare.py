@@ -36,6 +36,14 @@ WorkersOption = Annotated[
 RebuildOption = Annotated[
     bool, typer.Option("--rebuild", help="Rebuild caches even if current; also replaces a corrupt or foreign file.")
 ]
+VerifyOption = Annotated[
+    bool,
+    typer.Option(
+        "--verify",
+        help="Read each cache whole and check every scan's checksum; damage is exit 4 naming the scans "
+        "(with --rebuild: reported, then rebuilt).",
+    ),
+]
 CompressionOption = Annotated[
     str,
     typer.Option(
@@ -129,6 +137,7 @@ def _run(
     compression: str,
     as_json: bool,
     extra: dict[str, Any] | None = None,
+    verify: bool = False,
 ) -> None:
     from lidarseg_cli.datasets.cache import DEFAULT_COMPRESSION, _layout
     from lidarseg_cli.plugins import PluginRegistry
@@ -149,6 +158,7 @@ def _run(
             splits=splits,
             workers=_workers(workers),
             rebuild=rebuild,
+            verify=verify,
             progress=bars,
             log=log,
             compression=compression,
@@ -190,6 +200,7 @@ def semantickitti(
     cache_dir: CacheDirOption = None,
     workers: WorkersOption = 0,
     rebuild: RebuildOption = False,
+    verify: VerifyOption = False,
     compression: CompressionOption = "none",
     as_json: JsonOption = False,
 ) -> None:
@@ -212,7 +223,7 @@ def semantickitti(
         labels=labels,  # type: ignore[arg-type]
         cache_dir=str(cache_dir) if cache_dir else None,
     )
-    _run("semantickitti", cfg, splits or None, workers, rebuild, compression, as_json)
+    _run("semantickitti", cfg, splits or None, workers, rebuild, compression, as_json, verify=verify)
 
 
 @app.command("synthetic")
@@ -232,6 +243,7 @@ def synthetic(
     cache_dir: CacheDirOption = None,
     workers: WorkersOption = 0,
     rebuild: RebuildOption = False,
+    verify: VerifyOption = False,
     compression: CompressionOption = "none",
     as_json: JsonOption = False,
 ) -> None:
@@ -247,7 +259,7 @@ def synthetic(
         synthetic=SyntheticConfig(train_scans=scans, val_scans=val_scans, test_scans=test_scans, seed=seed),
     )  # fmt: skip
     extra = {"synthetic": {"train_scans": scans, "val_scans": val_scans, "test_scans": test_scans, "seed": seed}}
-    _run("synthetic", cfg, None, workers, rebuild, compression, as_json, extra)
+    _run("synthetic", cfg, None, workers, rebuild, compression, as_json, extra, verify=verify)
 
 
 def _split_scopes(splits: list[str], scopes: list[str], what: str) -> dict[str, list[str]]:
@@ -299,6 +311,7 @@ def nuscenes(
     cache_dir: CacheDirOption = None,
     workers: WorkersOption = 0,
     rebuild: RebuildOption = False,
+    verify: VerifyOption = False,
     compression: CompressionOption = "none",
     as_json: JsonOption = False,
 ) -> None:
@@ -315,7 +328,7 @@ def nuscenes(
         name="nuscenes", root=str(root) if root else None, version=version, splits=custom,
         cache_dir=str(cache_dir) if cache_dir else None,
     )  # fmt: skip
-    _run("nuscenes", cfg, splits or None, workers, rebuild, compression, as_json, {"version": version})
+    _run("nuscenes", cfg, splits or None, workers, rebuild, compression, as_json, {"version": version}, verify=verify)
 
 
 @app.command("scribblekitti")
@@ -340,6 +353,7 @@ def scribblekitti(
     cache_dir: CacheDirOption = None,
     workers: WorkersOption = 0,
     rebuild: RebuildOption = False,
+    verify: VerifyOption = False,
     compression: CompressionOption = "none",
     as_json: JsonOption = False,
 ) -> None:
@@ -358,4 +372,4 @@ def scribblekitti(
         splits=custom,
         cache_dir=str(cache_dir) if cache_dir else None,
     )
-    _run("scribblekitti", cfg, splits or None, workers, rebuild, compression, as_json)
+    _run("scribblekitti", cfg, splits or None, workers, rebuild, compression, as_json, verify=verify)

@@ -64,12 +64,13 @@ def _random_reads(source: Any, reads: int) -> dict[str, float]:
     rng = np.random.default_rng(0)
     idx = rng.integers(0, len(source), reads)
     source[0]
-    t = time.perf_counter()
+    t, cpu = time.perf_counter(), time.process_time()
     nbytes = 0
     for i in idx:
         nbytes += source[int(i)]["points"].nbytes
-    dt = time.perf_counter() - t
-    return {"scans_per_s": reads / dt, "points_MB_per_s": nbytes / dt / 1e6}
+    dt, dcpu = time.perf_counter() - t, time.process_time() - cpu
+    # CPU time too: on a shared machine it is less disturbed by other jobs than wall time
+    return {"scans_per_s": reads / dt, "points_MB_per_s": nbytes / dt / 1e6, "scans_per_cpu_s": reads / max(dcpu, 1e-9)}
 
 
 def _spread(values: list[float]) -> dict[str, Any]:
@@ -82,13 +83,16 @@ def _checksum_cost(path: Path, reads: int, repeats: int) -> dict[str, Any]:
         "with": cache.CacheSource(path, INFO, "train"),
         "without": cache.CacheSource(path, INFO, "train", verify=False),
     }
-    rates: dict[str, list[float]] = {k: [] for k in sources}
+    runs: dict[str, list[dict[str, float]]] = {k: [] for k in sources}
     for i in range(repeats):
         for k in sorted(sources, reverse=i % 2 == 1):  # alternate the order: neither side always runs first
-            rates[k].append(_random_reads(sources[k], reads)["scans_per_s"])
-    ratios = [w / wo for w, wo in zip(rates["with"], rates["without"], strict=True)]
-    out: dict[str, Any] = {f"{k}_checksums_scans_per_s": _spread(v) for k, v in rates.items()}
-    out["with_over_without"] = _spread(ratios)
+            runs[k].append(_random_reads(sources[k], reads))
+    out: dict[str, Any] = {}
+    for clock in ("scans_per_s", "scans_per_cpu_s"):
+        rates = {k: [r[clock] for r in v] for k, v in runs.items()}
+        out.update({f"{k}_checksums_{clock}": _spread(v) for k, v in rates.items()})
+        ratios = [w / wo for w, wo in zip(rates["with"], rates["without"], strict=True)]
+        out[f"with_over_without_{'wall' if clock == 'scans_per_s' else 'cpu'}"] = _spread(ratios)
     with contextlib.suppress(OSError, AttributeError):  # not on every platform
         out["load_average"] = list(os.getloadavg())
     return out
