@@ -22,28 +22,43 @@ SetOption = Annotated[
 
 @app.command("list")
 def list_cmd(
+    reproduces: Annotated[
+        str | None,
+        typer.Option(
+            "--reproduces",
+            help="Only presets that reproduce a row of the technical report whose entry contains this text "
+            "(case-insensitive), e.g. --reproduces 'Table 2' or --reproduces 'nuScenes'.",
+        ),
+    ] = None,
     as_json: Annotated[
         bool, typer.Option("--json", help="Print one JSON document (schema lidarseg.presets/1).")
     ] = False,
 ) -> None:
-    """List every preset: built-in ones and those contributed by plugins."""
-    presets = list_presets()
+    """List every preset: built-in ones and those contributed by plugins, with the report rows they reproduce."""
+    presets = list_presets(reproduces=reproduces)
     if as_json:
         emit_json(
             "lidarseg.presets/1",
             {
                 "presets": [
-                    {"name": p.name, "source": p.source, "location": p.location, "description": p.description}
+                    {
+                        "name": p.name,
+                        "source": p.source,
+                        "location": p.location,
+                        "description": p.description,
+                        "reproduces": list(p.reproduces),
+                    }
                     for p in presets
                 ]
             },
         )
         return
-    table = Table(title="lidarseg presets")
-    for col in ("name", "source", "description"):
+    title = "lidarseg presets" if reproduces is None else f"lidarseg presets reproducing {reproduces!r}"
+    table = Table(title=title)
+    for col in ("name", "source", "reproduces", "description"):
         table.add_column(col, overflow="fold")
     for p in presets:
-        table.add_row(p.name, p.source, p.description)
+        table.add_row(p.name, p.source, "\n".join(p.reproduces), p.description)
     stdout().print(table)
 
 

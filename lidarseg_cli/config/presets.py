@@ -8,6 +8,7 @@ given as a path to a TOML file.
 
 from __future__ import annotations
 
+import difflib
 from dataclasses import dataclass
 from importlib import resources
 from importlib.resources.abc import Traversable
@@ -33,6 +34,13 @@ class PresetInfo:
     source: str  # "builtin", "plugin:<distribution>" or "file"
     location: str
     description: str
+    reproduces: tuple[str, ...] = ()
+    """The technical report's rows the preset reproduces (its ``reproduces`` list)."""
+
+    def matches(self, text: str) -> bool:
+        """Whether one of the ``reproduces`` entries contains ``text`` (case-insensitive)."""
+        needle = text.casefold()
+        return any(needle in row.casefold() for row in self.reproduces)
 
 
 @dataclass(frozen=True)
@@ -67,19 +75,26 @@ def _read_toml(file: Traversable, label: str) -> dict[str, Any]:
         raise ConfigError(f"preset {label} cannot be read: {exc}") from exc
 
 
-def _description(file: Traversable) -> str:
+def _info(name: str, source: str, file: Traversable) -> PresetInfo:
+    """A listing entry: the preset's ``description`` and ``reproduces`` (read without validation)."""
     try:
         data = tomllib.loads(file.read_text(encoding="utf-8"))
     except (tomllib.TOMLDecodeError, OSError, UnicodeDecodeError):
-        return "(unreadable)"
-    return str(data.get("description", ""))
+        return PresetInfo(name, source, str(file), "(unreadable)")
+    return _with_table(PresetInfo(name, source, str(file), ""), data)
 
 
-def _catalogue(registry: PluginRegistry) -> dict[str, tuple[PresetInfo, Traversable]]:
-    found: dict[str, tuple[PresetInfo, Traversable]] = {}
+def _with_table(info: PresetInfo, data: dict[str, Any]) -> PresetInfo:
+    rows = data.get("reproduces", [])
+    reproduces = tuple(str(r) for r in rows) if isinstance(rows, list) else ()
+    return PresetInfo(info.name, info.source, info.location, str(data.get("description", "")), reproduces)
+
+
+def _catalogue(registry: PluginRegistry) -> dict[str, tuple[str, Traversable]]:
+    """Preset name -> (source, file); the files are not read here."""
+    found: dict[str, tuple[str, Traversable]] = {}
     for file in _toml_files(builtin_preset_dir()):
-        name = file.name.removesuffix(".toml")
-        found[name] = (PresetInfo(name, "builtin", str(file), _description(file)), file)
+        found[file.name.removesuffix(".toml")] = ("builtin", file)
     for rec in registry.active("presets"):
         package = registry.load_all("presets").get(rec.name)
         if package is None:
@@ -88,14 +103,18 @@ def _catalogue(registry: PluginRegistry) -> dict[str, tuple[PresetInfo, Traversa
             name = file.name.removesuffix(".toml")
             if name in found:  # built-ins (and earlier plugins) win clashes
                 continue
-            found[name] = (PresetInfo(name, f"plugin:{rec.distribution}", str(file), _description(file)), file)
+            found[name] = (f"plugin:{rec.distribution}", file)
     return found
 
 
-def list_presets(registry: PluginRegistry | None = None) -> list[PresetInfo]:
-    """Every preset visible to this installation, sorted by name."""
+def list_presets(registry: PluginRegistry | None = None, *, reproduces: str | None = None) -> list[PresetInfo]:
+    """Every preset visible to this installation, sorted by name.
+
+    With ``reproduces``, only those with a ``reproduces`` row containing that text (case-insensitive).
+    """
     registry = registry or PluginRegistry()
-    return [info for info, _ in sorted(_catalogue(registry).values(), key=lambda t: t[0].name)]
+    found = [_info(name, source, file) for name, (source, file) in sorted(_catalogue(registry).items())]
+    return found if reproduces is None else [info for info in found if info.matches(reproduces)]
 
 
 def load_preset(name: str, registry: PluginRegistry | None = None) -> tuple[PresetInfo, dict[str, Any]]:
@@ -110,10 +129,14 @@ def load_preset(name: str, registry: PluginRegistry | None = None) -> tuple[Pres
         return PresetInfo(path.stem, "file", str(path), ""), _read_toml(path, str(path))
     catalogue = _catalogue(registry)
     if name not in catalogue:
-        known = ", ".join(sorted(catalogue)) or "none"
-        raise ConfigError(f"unknown preset {name!r}", hint=f"available: {known}; see `lidarseg presets list`")
-    info, file = catalogue[name]
-    return info, _read_toml(file, info.location)
+        close = difflib.get_close_matches(name, list(catalogue), n=5, cutoff=0.6)
+        known = f"did you mean {', '.join(close)}? " if close else ""
+        raise ConfigError(
+            f"unknown preset {name!r}", hint=f"{known}see `lidarseg presets list` ({len(catalogue)} presets)"
+        )
+    source, file = catalogue[name]
+    table = _read_toml(file, str(file))
+    return _with_table(PresetInfo(name, source, str(file), ""), table), table
 
 
 def parse_override(text: str) -> tuple[list[str], Any]:

@@ -182,6 +182,10 @@ class RunConfig(_Section):
     """Everything a run needs; one preset file describes one of these."""
 
     description: str = ""
+    reproduces: list[str] = Field(
+        default_factory=list,
+        description="the technical report's rows this preset reproduces, e.g. 'Table 2: MinkUNet +Mix, SemanticKITTI'",
+    )
     model: ModelConfig = Field(default_factory=ModelConfig)
     backend: BackendConfig = Field(default_factory=BackendConfig)
     dataset: DatasetConfig = Field(default_factory=DatasetConfig)
