@@ -195,10 +195,10 @@ class PolarNet(nn.Module):
             raise DataError("a training batch needs labels")
         feats, bev, height = self.project(batch)
         table = self.grid_logits(self.bev_features(feats, bev, batch.batch_size))
-        cells = torch.stack([bev, height], dim=1)
-        voxels = grid_voxelize(torch.cat([cells, torch.zeros_like(bev)[:, None]], dim=1), None)
+        phi = self.grid.grid_size[1]  # (batch·ρ, φ, height): the flat BEV index exceeds the packable range
+        voxels = grid_voxelize(torch.stack([bev // phi, bev % phi, height], dim=1), None)
         labels = majority_vote(batch.labels, voxels.inverse, voxels.num_voxels)
-        logits = table[voxels.coords[:, 1].long(), voxels.coords[:, 2].long()]
+        logits = table[(voxels.coords[:, 1] * phi + voxels.coords[:, 2]).long(), voxels.coords[:, 3].long()]
         return self.loss(logits, labels)
 
     # -- ONNX export -----------------------------------------------------------------------------
