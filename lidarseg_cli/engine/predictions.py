@@ -261,12 +261,8 @@ def render_bev(
     size: int = 800,
 ) -> None:
     """A bird's-eye-view PNG (±``extent`` m, x up, y left) coloured by predicted class."""
-    try:
-        from PIL import Image
-    except ImportError as exc:
-        raise UsageError(
-            "--render needs Pillow, which is not installed", hint="pip install 'lidarseg[viz]' (or pillow)"
-        ) from exc
+    from PIL import Image
+
     colours = np.zeros((len(palette) + 1, 3), dtype=np.uint8)
     colours[: len(palette)] = np.asarray(palette, dtype=np.uint8)
     colours[-1] = (128, 128, 128)  # predictions outside the classes
