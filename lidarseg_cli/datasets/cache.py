@@ -31,6 +31,7 @@ import multiprocessing
 import os
 import shutil
 import sys
+import threading
 import time
 from collections.abc import Callable, Iterator
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
@@ -249,6 +250,18 @@ def _init_worker(read_scan: Callable[[ScanRef], Scan], lut: np.ndarray, map_hash
     _worker_state.update(read_scan=read_scan, lut=lut, map_hash=map_hash, delay=delay)
 
 
+def _init_pool_worker(parent: int, *init: Any) -> None:
+    """Pool initializer: :func:`_init_worker`, and exit once the parent is gone (a killed ``prepare`` leaves none)."""
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(1.0)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="lidarseg-parent-watch", daemon=True).start()
+    _init_worker(*init)
+
+
 def _shard_name(scan_id: str) -> str:
     return scan_id.replace("/", "_") + ".npz"
 
@@ -305,7 +318,9 @@ def _run(tasks: list[ScanRef], parts: Path, workers: int, init: tuple[Any, ...])
         for ref in tasks:
             yield _shard_scan(ref, parts)
         return
-    pool = ProcessPoolExecutor(max_workers=workers, mp_context=_mp_context(), initializer=_init_worker, initargs=init)
+    pool = ProcessPoolExecutor(
+        max_workers=workers, mp_context=_mp_context(), initializer=_init_pool_worker, initargs=(os.getpid(), *init)
+    )
     try:
         pending: set[Future[dict[str, Any]]] = set()
         it = iter(tasks)

@@ -141,23 +141,47 @@ def test_second_prepare_waits_and_reuses(kitti30: Path, tmp_path: Path) -> None:
     assert a["status"] == "built" and b["status"] == "reused" and "another process" in b["reason"]
 
 
+def _children(pid: int) -> list[int]:
+    """The child processes of ``pid`` (Linux /proc; elsewhere none are checked)."""
+    listing = Path(f"/proc/{pid}/task/{pid}/children")
+    return [int(c) for c in listing.read_text().split()] if listing.exists() else []
+
+
+def _alive(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except (FileNotFoundError, ProcessLookupError, IndexError):
+        return False
+    return state not in ("Z", "X")  # a zombie has exited
+
+
 @pytest.mark.skipif(sys.platform == "win32", reason="SIGKILL")
 def test_killed_lock_holder_never_blocks(kitti30: Path, tmp_path: Path) -> None:
     cache_dir = tmp_path / "c"
-    holder = _cli(
-        *_prepare_args(kitti30, cache_dir, "--workers", "1"),
-        env={"LIDARSEG_TEST_SCAN_DELAY": "0.2"},
+    holder = subprocess.Popen(  # no pipes: reader processes that outlived it would keep them open
+        [sys.executable, "-m", "lidarseg_cli", *_prepare_args(kitti30, cache_dir, "--workers", "2")],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        env={**os.environ, "LIDARSEG_TEST_SCAN_DELAY": "0.2"},
     )
+    workers: list[int] = []
     try:
         _wait_for_shards(cache_dir, 3, holder)
         (lock,) = cache_dir.glob("semantickitti/*.h5.lock")
         with pytest.raises(Timeout):  # it really holds the lock
             FileLock(lock).acquire(blocking=False)
-        holder.send_signal(signal.SIGKILL)
+        workers = _children(holder.pid)
+        holder.send_signal(signal.SIGKILL)  # only the parent: its reader processes must notice and exit
         holder.wait(30)
+        deadline = time.monotonic() + 30
+        while any(_alive(pid) for pid in workers):
+            assert time.monotonic() < deadline, f"reader processes {workers} outlived the killed prepare"
+            time.sleep(0.1)
     finally:
         holder.kill()
-        holder.communicate()
+        holder.wait(30)
+        for pid in filter(_alive, workers):
+            os.kill(pid, signal.SIGKILL)
     assert holder.returncode == -signal.SIGKILL
     assert lock.exists()  # the lock file stays behind, its OS lock went with the process
     stray = lock.with_name(f".{lock.name.removesuffix('.lock')}.tmp99999")
