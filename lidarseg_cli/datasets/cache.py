@@ -112,8 +112,9 @@ def _checksum(a: np.ndarray) -> list[int]:
     Fletcher's two-sum construction with 4 KiB blocks as its unit, over little-endian 64-bit words:
     one change anywhere changes the first sum, and blocks moved, swapped or overwritten with other data
     change at least one of them (a false match is about 2^-64 for random damage). It is one memory-bound
-    numpy pass, ~0.05 ms for a 2 MB scan: stdlib ``zlib.crc32`` and HDF5's fletcher32 filter cost
-    30-50 % of the random-read speed (docs/datasets.md, "Integrity"). Not a defence against tampering.
+    numpy pass (a 2 MB scan: 0.05 ms from cache, ~0.15 ms from memory), where stdlib ``zlib.crc32`` and
+    HDF5's fletcher32 filter cost about half the random-read speed (docs/datasets.md, "Integrity").
+    Not a defence against tampering.
     """
     data = np.ascontiguousarray(a).reshape(-1).view(np.uint8)
     n = data.size // 8
