@@ -9,9 +9,10 @@ import sys
 import tempfile
 from enum import Enum
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any
 
 import typer
+from rich.console import Console
 
 from lidarseg_cli.cli.options import BackendOption, DeviceOption, JsonOption, PresetOption, SetOption
 from lidarseg_cli.cli.output import emit_json, stderr
@@ -207,6 +208,7 @@ def train(
     dev = distributed.rank_device(dctx, resolve_device(device))
     distributed.init(dctx, dev)
     console = stderr() if dctx.is_main else None
+    status = int(ExitCode.OK)  # what this process exits with (a distributed rank leaves with it, see shutdown)
     try:
         failure: LidarsegError | None = None
         trainer: Trainer | None = None
@@ -266,18 +268,37 @@ def train(
                 f"cannot write to the work directory {work}: {exc.strerror}",
                 hint="free disk space or pass a writable --work-dir",
             ) from exc
+        if console is not None:
+            _report(console, summary, work, as_json=as_json)
+    except BaseException as exc:
+        status = _exit_code(exc)
+        raise
     finally:
-        distributed.shutdown()
-    if not dctx.is_main:
-        return
-    assert console is not None
+        distributed.shutdown(exit_status=status)
+
+
+def _report(console: Console, summary: dict[str, Any], work: Path, *, as_json: bool) -> None:
+    """Rank 0's last words: the JSON summary or one line."""
     if as_json:
         emit_json(SCHEMA, summary)
-    else:
-        best = summary["best_miou"]
-        console.print(
-            f"done: {summary['steps']} steps in {summary['seconds']:.1f}s, final loss {summary['final_loss']:.4f}"
-            + (f", best mIoU {best * 100:.2f} at step {summary['best_step']}" if best is not None else "")
-            + f"; checkpoints in {work}",
-            highlight=False,
-        )
+        return
+    best = summary["best_miou"]
+    console.print(
+        f"done: {summary['steps']} steps in {summary['seconds']:.1f}s, final loss {summary['final_loss']:.4f}"
+        + (f", best mIoU {best * 100:.2f} at step {summary['best_step']}" if best is not None else "")
+        + f"; checkpoints in {work}",
+        highlight=False,
+    )
+
+
+def _exit_code(exc: BaseException) -> int:
+    """The exit code the CLI (``cli.app.main``) gives ``exc``: a distributed rank leaves with it."""
+    if isinstance(exc, LidarsegError):
+        return int(exc.exit_code)
+    if isinstance(exc, typer.Exit):
+        return int(exc.exit_code)
+    if isinstance(exc, (KeyboardInterrupt, typer.Abort)):
+        return int(ExitCode.INTERRUPTED)
+    if isinstance(exc, BrokenPipeError):
+        return int(ExitCode.OK)
+    return 1  # a bug: Python prints the traceback and exits 1

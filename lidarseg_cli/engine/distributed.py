@@ -23,8 +23,11 @@ others fail (connection closed) or time out; :func:`translated` turns that into 
 
 from __future__ import annotations
 
+import atexit
 import contextlib
 import datetime
+import logging
+import multiprocessing
 import os
 import signal
 import socket
@@ -165,6 +168,8 @@ def init(ctx: DistContext, device: torch.device) -> None:
     if device.type == "cuda":
         torch.cuda.set_device(device)
         kwargs["device_id"] = device
+    atexit.unregister(_leave)
+    atexit.register(_leave)  # runs after the exit steps registered later (LIFO), before those of earlier imports
     with translated(ctx, "while joining the process group"):
         dist.init_process_group(
             backend,
@@ -175,11 +180,45 @@ def init(ctx: DistContext, device: torch.device) -> None:
         )
 
 
-def shutdown() -> None:
-    """Leave the process group (a no-op when none was joined)."""
-    if dist.is_available() and dist.is_initialized():
+_leave_with: int | None = None
+"""The exit status :func:`shutdown` was given: the process ends with it at its last exit step."""
+
+
+def shutdown(exit_status: int | None = None) -> None:
+    """Leave the process group (a no-op when none was joined); with ``exit_status``, skip Python's teardown.
+
+    gloo's worker threads outlive ``destroy_process_group`` (DistributedDataParallel keeps the group)
+    and release each collective's tensors only after the caller has its result; releasing a tensor
+    that Python already dropped takes the GIL. Once the interpreter is finalizing, Python 3.11 ends
+    such a thread with ``pthread_exit``, whose unwinding through gloo's ``noexcept`` destructors calls
+    ``std::terminate`` ("terminate called without an active exception"): SIGABRT, exit 134, after the
+    rank had reported its error. So a rank that has joined a group and says how it exits ends at
+    its last ``atexit`` step with ``os._exit(exit_status)``, after its output is flushed and its
+    children stopped, without running the interpreter's finalization at all.
+    """
+    global _leave_with
+    if not (dist.is_available() and dist.is_initialized()):
+        return
+    with contextlib.suppress(Exception):
+        dist.destroy_process_group()
+    if exit_status is not None:
+        _leave_with = int(exit_status)
+
+
+def _leave() -> None:
+    """The ``atexit`` step registered by :func:`init`: end with :func:`shutdown`'s status, if it was given."""
+    if _leave_with is None:
+        return
+    logging.shutdown()  # the atexit steps registered before init() (logging, multiprocessing) do not run
+    for child in multiprocessing.active_children():
+        if child.daemon:  # e.g. data loader workers, as multiprocessing's own exit step does
+            child.terminate()
+    for child in multiprocessing.active_children():
+        child.join(timeout=5)
+    for stream in (sys.stdout, sys.stderr):
         with contextlib.suppress(Exception):
-            dist.destroy_process_group()
+            stream.flush()
+    os._exit(_leave_with)
 
 
 def _comm_device() -> torch.device:

@@ -103,19 +103,23 @@ def main() -> int:
         if event == "step" and ctx.rank == args.signal_rank and trainer.state.step == args.signal_step:
             os.kill(os.getpid(), getattr(signal, args.signal))
 
+    status = int(ExitCode.OK)
     try:
         distributed.init(ctx, torch.device("cpu"))
         make_trainer(args, ctx, [hook]).run()
     except TrainingInterrupted as exc:
         if ctx.is_main:
             sys.stderr.write(f"interrupted at step {exc.step}; checkpoint saved to {exc.checkpoint}\n")
-        return int(ExitCode.INTERRUPTED)
+        status = int(ExitCode.INTERRUPTED)
     except LidarsegError as exc:
         sys.stderr.write(f"lidarseg: error: {exc.one_line()}\n")
-        return int(exc.exit_code)
+        status = int(exc.exit_code)
+    except BaseException:
+        status = 1  # a bug: Python prints the traceback and exits 1
+        raise
     finally:
-        distributed.shutdown()
-    return 0
+        distributed.shutdown(exit_status=status)  # as the CLI does: the rank ends without Python's teardown
+    return status
 
 
 if __name__ == "__main__":
