@@ -66,12 +66,13 @@ def _without_nproc(argv: list[str]) -> list[str]:
     return out
 
 
-def _launch(ctx: typer.Context, nproc: int) -> None:
+def _launch(ctx: typer.Context, nproc: int, threads: int | None) -> None:
     """Start ``nproc`` ranks of this very command (without ``--nproc``) and exit with their status."""
     argv = list(getattr(ctx.find_root().obj, "argv", None) or sys.argv[1:])
     from lidarseg_cli.engine.distributed import launch
 
-    raise typer.Exit(launch(nproc, [sys.executable, "-m", "lidarseg_cli", *_without_nproc(argv)]))
+    command = [sys.executable, "-m", "lidarseg_cli", *_without_nproc(argv)]
+    raise typer.Exit(launch(nproc, command, threads=threads))
 
 
 class SemiMethod(str, Enum):
@@ -171,6 +172,16 @@ def train(
             "or LIDARSEG_DIST_TIMEOUT).",
         ),
     ] = None,
+    threads: Annotated[
+        int | None,
+        typer.Option(
+            "--threads",
+            min=1,
+            help="CPU threads of each training process (torch.set_num_threads). Default: OMP_NUM_THREADS if set, "
+            "else with --nproc N (or torchrun) max(1, cores // N) per rank, else PyTorch's default. "
+            "Recorded in WORK_DIR/config.json (threads_per_rank).",
+        ),
+    ] = None,
     as_json: JsonOption = False,
 ) -> None:
     """Train the model of a preset on its data set, validating periodically and keeping last/best checkpoints.
@@ -186,7 +197,7 @@ def train(
     if dist_timeout is not None:
         os.environ["LIDARSEG_DIST_TIMEOUT"] = repr(float(dist_timeout))  # the launcher and every rank
     if nproc is not None and nproc > 1 and "WORLD_SIZE" not in os.environ:
-        _launch(ctx, nproc)
+        _launch(ctx, nproc, threads)
     overrides = list(overrides or []) + semi_overrides(semi, labeled_fraction)
     extra = list(overrides)
     if amp is not None:
@@ -205,6 +216,7 @@ def train(
     from lidarseg_cli.engine.trainer import Trainer, TrainingInterrupted
 
     dctx = distributed.context_from_env(dist_timeout)
+    distributed.apply_threads(dctx, threads)
     dev = distributed.rank_device(dctx, resolve_device(device))
     distributed.init(dctx, dev)
     console = stderr() if dctx.is_main else None

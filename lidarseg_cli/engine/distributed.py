@@ -122,6 +122,42 @@ def context_from_env(timeout_s: float | None = None) -> DistContext:
     )
 
 
+THREADS_ENV = "OMP_NUM_THREADS"
+"""The thread count the user (or torchrun) chose for every process; PyTorch and OpenMP follow it."""
+
+
+def cpu_cores() -> int:
+    """The CPU cores this process may run on (its affinity mask, else the machine's count)."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):
+        return max(1, os.cpu_count() or 1)
+
+
+def resolve_threads(threads: int | None, processes: int, cores: int | None = None) -> int | None:
+    """The CPU threads of each of ``processes`` processes on this machine; ``None``: PyTorch's own default.
+
+    ``--threads`` wins; then ``OMP_NUM_THREADS`` (``None``: PyTorch already follows it); else several
+    ranks on one machine share its cores, ``max(1, cores // processes)`` each (torchrun sets one
+    thread per rank) instead of each taking every core, which oversubscribes the machine.
+    """
+    if threads is not None:
+        if threads < 1:
+            raise UsageError(f"--threads must be at least 1, got {threads}")
+        return threads
+    if os.environ.get(THREADS_ENV, "").strip() or processes <= 1:
+        return None
+    return max(1, (cpu_cores() if cores is None else cores) // processes)
+
+
+def apply_threads(ctx: DistContext, threads: int | None) -> int:
+    """Set this process's torch thread count by :func:`resolve_threads`; returns the count in effect."""
+    wanted = resolve_threads(threads, ctx.local_world_size if ctx.enabled else 1)
+    if wanted is not None and wanted != torch.get_num_threads():
+        torch.set_num_threads(wanted)
+    return torch.get_num_threads()
+
+
 def rank_device(ctx: DistContext, device: torch.device) -> torch.device:
     """On CUDA each local rank gets its own GPU (``cuda:LOCAL_RANK``)."""
     if device.type != "cuda" or not ctx.enabled:
@@ -477,8 +513,11 @@ def exit_status(codes: list[int | None], order: list[int]) -> int:
     return as_code[0] if as_code else 1
 
 
-def launch(nproc: int, command: list[str], *, grace_s: float | None = None) -> int:
+def launch(nproc: int, command: list[str], *, grace_s: float | None = None, threads: int | None = None) -> int:
     """Run ``command`` as ``nproc`` ranks on this machine (torchrun's environment) and supervise them.
+
+    Each rank gets ``OMP_NUM_THREADS`` = ``threads``, else the caller's ``OMP_NUM_THREADS``, else
+    ``max(1, cores // nproc)`` (:func:`resolve_threads`), so that the ranks share the cores.
 
     The workers run in their own session: Ctrl-C and SIGTERM reach the launcher, which forwards
     each signal once to every worker (so a first Ctrl-C saves, a second aborts, as in a single
@@ -490,8 +529,10 @@ def launch(nproc: int, command: list[str], *, grace_s: float | None = None) -> i
     timeout = default_timeout()
     grace = timeout + 30.0 if grace_s is None else grace_s
     port = free_port()
+    per_rank = resolve_threads(threads, nproc)
     env = {
         **os.environ,
+        **({THREADS_ENV: str(per_rank)} if per_rank is not None else {}),
         "MASTER_ADDR": "127.0.0.1",
         "MASTER_PORT": str(port),
         "WORLD_SIZE": str(nproc),

@@ -547,11 +547,11 @@ class Trainer:
             seed_everything(rank_seed(self.config.train.seed, self.dist.rank))  # augmentations differ per rank
             if self.dist.is_main:
                 (self.work_dir / METRICS_LOG).unlink(missing_ok=True)
+        # each rank's CPU thread count (--threads / OMP_NUM_THREADS / cores per rank), to tell slow runs apart
+        threads = distributed.gather_to_main(self.dist, torch.get_num_threads(), "collecting the thread counts")
         if self.dist.is_main:
-            (self.work_dir / CONFIG_FILE).write_text(
-                json.dumps({"preset": self.preset, "config": self.config.model_dump(mode="json")}, indent=2) + "\n",
-                encoding="utf-8",
-            )
+            record = {"preset": self.preset, "config": self.config.model_dump(mode="json"), "threads_per_rank": threads}
+            (self.work_dir / CONFIG_FILE).write_text(json.dumps(record, indent=2) + "\n", encoding="utf-8")
         if self.dist.enabled:
             self._ddp = distributed.wrap(self.dist, self.model, self._step_loss, self.device)
         self._open_tensorboard()

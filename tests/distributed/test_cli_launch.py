@@ -92,3 +92,48 @@ def test_torchrun_runs_the_same_two_process_training(
     assert a["state_dict"].keys() == b["state_dict"].keys()
     for key, value in a["state_dict"].items():
         assert torch.equal(value, b["state_dict"][key]), key
+
+
+def threads_per_rank(
+    data: Path, root: Path, *extra: str, omp: int | None = None, nproc: int = 2
+) -> tuple[list[int], subprocess.CompletedProcess[str]]:
+    """A 1-step run of the CLI with ``OMP_NUM_THREADS`` unset (or ``omp``); each rank's recorded thread count."""
+    env = {k: v for k, v in os.environ.items() if k not in ("OMP_NUM_THREADS", "MKL_NUM_THREADS")}
+    if omp is not None:
+        env["OMP_NUM_THREADS"] = str(omp)
+    root.mkdir(parents=True, exist_ok=True)
+    work = root / "work"
+    short = ["--set", "train.iterations=1", "--set", "train.val_interval=1"]
+    launcher = ["--nproc", str(nproc)] if nproc > 1 else []
+    cmd = [sys.executable, "-m", "lidarseg_cli", *tiny_run(data), *short, *launcher, *extra, "-w", str(work)]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=120, cwd=root, env=env)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    return json.loads((work / "config.json").read_text())["threads_per_rank"], proc
+
+
+def per_rank_default() -> int:
+    """What ``--nproc 2`` gives each rank on this machine: the cores shared out, at least one."""
+    return max(1, len(os.sched_getaffinity(0)) // 2)
+
+
+def test_nproc_shares_the_cores_between_the_ranks(
+    nproc_run: tuple[Path, Path, subprocess.CompletedProcess[str]], tmp_path: Path
+) -> None:
+    # without OMP_NUM_THREADS each rank used to keep one thread per core of the whole machine
+    threads, _ = threads_per_rank(nproc_run[0], tmp_path)
+    assert threads == [per_rank_default()] * 2
+
+
+@pytest.mark.slow
+def test_omp_num_threads_and_then_threads_option_win_over_the_default(
+    nproc_run: tuple[Path, Path, subprocess.CompletedProcess[str]], tmp_path: Path
+) -> None:
+    data, default = nproc_run[0], per_rank_default()
+    threads, _ = threads_per_rank(data, tmp_path / "omp", omp=default + 1)
+    assert threads == [default + 1] * 2
+    # --threads beats OMP_NUM_THREADS
+    threads, _ = threads_per_rank(data, tmp_path / "option", "--threads", str(default), omp=default + 1)
+    assert threads == [default] * 2
+    # one process: --threads applies too
+    threads, _ = threads_per_rank(data, tmp_path / "single", "--threads", str(default), omp=default + 1, nproc=1)
+    assert threads == [default]
