@@ -68,6 +68,7 @@ def test_prepare_train_eval_submission_scored_by_the_devkit(tmp_path: Path, nusc
         'dataset.name="nuscenes"', f'dataset.root="{root}"', 'dataset.version="v1.0-mini"', splits,
         "dataset.voxel_size=0.2", f"train.iterations={ITERATIONS}", "train.batch_size=2", "train.lr=0.02",
         f"train.val_interval={ITERATIONS}", "train.log_interval=10", "train.seed=3",
+        "augmentations=[]",  # 40 steps learn the geometric labels; the preset's rotations would slow that
     ]  # fmt: skip
     train = run_cli(
         "train", "-p", "minkunet-18-w16", *[a for s in sets for a in ("--set", s)], "-w", str(work),
