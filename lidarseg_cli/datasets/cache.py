@@ -532,9 +532,10 @@ def build_split_cache(
 
     def finish(status: str, **extra: Any) -> dict[str, Any]:
         if verify:
-            checked = verify_cache(path, spec.info, split)
-            if checked:
-                raise _damage_error(path, checked, len(refs))
+            if _identity(path) != seen:  # a file this run has not read through yet
+                checked = verify_cache(path, spec.info, split)
+                if checked:
+                    raise _damage_error(path, checked, len(refs))
             summary["verify"] = {"checked_scans": len(refs), "damaged": damaged, "rebuilt": bool(damaged)}
             if log and status == "reused":
                 log(f"{where}: verified all {len(refs)} scans of {path}: every checksum matches")
