@@ -20,10 +20,8 @@ from typing import NamedTuple, Protocol, runtime_checkable
 
 import numpy as np
 
+from lidarseg_cli.datasets.base import IGNORE_INDEX as IGNORE_INDEX  # re-exported: label of added points
 from lidarseg_cli.errors import ConfigError
-
-IGNORE_INDEX = 255
-"""Label of points without a class (equal to ``lidarseg_cli.data.batch.IGNORE_INDEX``)."""
 
 
 class Scan(NamedTuple):

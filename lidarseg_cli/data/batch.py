@@ -14,8 +14,7 @@ from typing import Any
 import numpy as np
 import torch
 
-IGNORE_INDEX = 255
-"""Train id of points that carry no label (unlabelled, ignored or unknown raw ids)."""
+from lidarseg_cli.datasets.base import IGNORE_INDEX as IGNORE_INDEX  # re-exported for the models and losses
 
 
 @dataclass

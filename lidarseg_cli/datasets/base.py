@@ -20,7 +20,8 @@ import numpy as np
 from lidarseg_cli.errors import DataError
 
 IGNORE_INDEX = 255
-"""Train id of unlabelled/ignored points; equal to ``lidarseg_cli.data.batch.IGNORE_INDEX`` (torch-free copy)."""
+"""Train id of unlabelled/ignored points: the one definition (torch-free), re-exported by ``data.batch``
+and ``augmentations.base``."""
 
 API_VERSION = 1
 """Dataset plugin API implemented by this toolbox (``DatasetSpec.api_version``)."""
