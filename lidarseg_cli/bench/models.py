@@ -30,6 +30,8 @@ import numpy as np
 import torch
 
 from lidarseg_cli.bench.ops import _cpu_model
+from lidarseg_cli.models.api import capabilities_of
+from lidarseg_cli.models.losses import supervised_loss
 
 SCHEMA = "lidarseg.bench/1"
 DEFAULT_PRESET = "minkunet-34-w32"
@@ -114,14 +116,14 @@ class _Runner:
         self.model.train()
         self.optimizer.zero_grad(set_to_none=True)
         with self._autocast():
-            loss = self.model.training_loss(batch, self.backend)  # type: ignore[operator]
+            loss = supervised_loss(self.model, batch)
         loss.backward()
         self.optimizer.step()
 
     def infer_step(self, batch: Any) -> torch.Tensor:
         self.model.eval()
         with torch.no_grad(), self._autocast():
-            return self.model.forward(batch, backend=self.backend)  # type: ignore[no-any-return]
+            return self.model(batch)  # type: ignore[no-any-return]
 
 
 def _sync(device: torch.device) -> Callable[[], None]:
@@ -139,15 +141,17 @@ def load_scan(scan: Path | None, device: torch.device, seed: int = 0) -> tuple[A
     return collate([{"points": source.points, "labels": labels}]).to(device), source.name
 
 
-def build_bench_model(preset: str, voxel_size: float | None, seed: int = 0) -> tuple[torch.nn.Module, dict[str, Any]]:
-    """The preset's model (no voxel cap), seeded, and a description of it."""
+def build_bench_model(
+    preset: str, voxel_size: float | None, seed: int = 0, backend: Any | None = None
+) -> tuple[torch.nn.Module, dict[str, Any]]:
+    """The preset's model (no voxel cap) on ``backend`` (a voxel family's option), seeded, and a description of it."""
     from lidarseg_cli.config.presets import resolve
     from lidarseg_cli.engine.build import label_space, model_options
     from lidarseg_cli.models import count_parameters, create_model
 
     config = resolve(preset).config
     num_classes = label_space(config.dataset).num_classes
-    options = model_options(config, None)
+    options = model_options(config, backend)
     options.pop("max_voxels", None)
     if voxel_size is not None:
         options["voxel_size"] = voxel_size
@@ -207,7 +211,8 @@ def benchmark_models(
     reference, model_info = build_bench_model(preset, voxel_size)
     reference = reference.to(dev)
     state = copy.deepcopy(reference.state_dict())
-    num_voxels = int(reference.voxelize(batch).coords.shape[0])  # type: ignore[operator]
+    hooks = capabilities_of(reference).require_voxel_profile(f"{model_info['family']} ({preset})")
+    num_voxels = int(hooks.voxelize(batch).coords.shape[0])
 
     rows: list[dict[str, Any]] = []
     runners: list[tuple[dict[str, Any], _Runner]] = []
@@ -230,7 +235,7 @@ def benchmark_models(
             rows.append(row)
             if refusal:
                 continue
-            model = copy.deepcopy(reference)
+            model = build_bench_model(preset, voxel_size, backend=backend)[0].to(dev)  # runs on this backend
             model.load_state_dict(state)
             runner = _Runner(name, backend, model, torch.optim.AdamW(model.parameters(), lr=lr), dtype, dev)
             say(f"{name} {label}: parity")

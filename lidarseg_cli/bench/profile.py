@@ -76,6 +76,8 @@ def profile_model(
     from lidarseg_cli.engine.build import label_space, model_options
     from lidarseg_cli.engine.device import load_backend, resolve_device
     from lidarseg_cli.models import count_parameters, create_model
+    from lidarseg_cli.models.api import capabilities_of
+    from lidarseg_cli.models.losses import supervised_loss
 
     dev = resolve_device(device)
     torch.set_num_threads(threads)
@@ -83,16 +85,17 @@ def profile_model(
     be_name = backend or config.backend.name
     be = load_backend(be_name, dev, amp=False)
     num_classes = label_space(config.dataset).num_classes
-    options = model_options(config, None)
+    options = model_options(config, be)  # a voxel family runs on the backend profiled
     options.pop("max_voxels", None)
     if voxel_size is not None:
         options["voxel_size"] = voxel_size
     torch.manual_seed(seed)
     model = create_model(config.model.family, config.model.variant, num_classes=num_classes, **options).to(dev)
-    if not hasattr(model, "forward_voxels") or not hasattr(model, "voxelize"):
+    hooks = capabilities_of(model).voxel_profile
+    if hooks is None:
         raise ConfigError(
-            f"profile needs a voxel model (voxelize/forward_voxels), {config.model.family} is not one",
-            hint="profile a MinkUNet/SPVCNN preset",
+            f"profile needs a model that declares voxel profiling hooks, {config.model.family} declares none",
+            hint="profile a MinkUNet preset, or a plugin model whose capabilities() declare voxel_profile",
         )
     parameters = count_parameters(model)
 
@@ -141,11 +144,11 @@ def profile_model(
 
     def forward() -> float:
         start = time.perf_counter()
-        voxels = model.voxelize(batch)  # type: ignore[operator]
+        voxels = hooks.voxelize(batch)
         sync()
         t_vox = time.perf_counter()
         acc["<voxelize>"] += t_vox - start
-        voxel_logits = model.forward_voxels(batch.points, voxels, be)  # type: ignore[operator]
+        voxel_logits = hooks.voxel_logits(batch.points, voxels)
         sync()
         t_dev = time.perf_counter()
         _ = voxel_logits[voxels.inverse]
@@ -174,13 +177,13 @@ def profile_model(
 
     mem_fwd: dict[str, Any] = {}
     with torch.no_grad(), peak_memory(dev, mem_fwd):
-        model(batch, backend=be)
+        model(batch)
         sync()
     train_model = copy.deepcopy(model).train()
     mem_train: dict[str, Any] = {}
     with peak_memory(dev, mem_train):
         start = time.perf_counter()
-        train_model.training_loss(batch, be).backward()  # type: ignore[operator]
+        supervised_loss(train_model, batch).backward()
         sync()
         train_s = time.perf_counter() - start
 
@@ -208,7 +211,7 @@ def profile_model(
         agg["share"] += entry["share"]
         agg["macs"] += entry["macs"]
         agg["count"] += 1
-    voxels = model.voxelize(batch)  # type: ignore[operator]
+    voxels = hooks.voxelize(batch)
     data_s = statistics.median(data_times)
     return {
         "family": config.model.family,

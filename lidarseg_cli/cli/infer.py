@@ -440,6 +440,7 @@ def _apply_sensor(restored: Restored, spec: SensorSpec | None, log: Console) -> 
     from lidarseg_cli.errors import ConfigError
     from lidarseg_cli.io.sensors import SensorConfig
     from lidarseg_cli.models import get_family
+    from lidarseg_cli.models.api import capabilities_of
 
     config = restored.config
     family = config.model.family
@@ -452,21 +453,19 @@ def _apply_sensor(restored: Restored, spec: SensorSpec | None, log: Console) -> 
         )
         return restored, {"applied": False, "reason": f"{family} is a {representation} model"}
     model = restored.model
-    if not all(hasattr(model, k) for k in ("height", "fov_up", "fov_down")):
-        raise UsageError(f"model family {family!r} does not expose its range-image geometry; --sensor cannot apply")
-    trained = SensorConfig(beams=model.height, fov_up=model.fov_up, fov_down=model.fov_down)
+    declared = capabilities_of(model).range_geometry
+    if declared is None:
+        raise UsageError(f"model family {family!r} does not declare its range-image geometry; --sensor cannot apply")
+    trained = SensorConfig(beams=declared.beams, fov_up=declared.fov_up, fov_down=declared.fov_down)
     geometry = spec.resolve(trained)
-    if geometry.beams % 8:
+    multiple = declared.beam_multiple
+    if geometry.beams % multiple:
         raise ConfigError(
-            f"--sensor {spec.text!r}: {family} needs a multiple of 8 beams (range-image rows), got {geometry.beams}",
-            hint="round the beam count up to a multiple of 8 and widen the field of view to match",
+            f"--sensor {spec.text!r}: {family} needs a multiple of {multiple} beams (range-image rows), "
+            f"got {geometry.beams}",
+            hint=f"round the beam count up to a multiple of {multiple} and widen the field of view to match",
         )
-    options = {
-        **config.model.options,
-        "height": geometry.beams,
-        "fov_up": geometry.fov_up,
-        "fov_down": geometry.fov_down,
-    }
+    options = {**config.model.options, **declared.options(geometry.beams, geometry.fov_up, geometry.fov_down)}
     new_config = config.model_copy(update={"model": config.model.model_copy(update={"options": options})})
     rebuilt = build_model(new_config, restored.labels.num_classes, None)
     rebuilt.load_state_dict(model.state_dict())

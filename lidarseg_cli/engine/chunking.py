@@ -1,19 +1,22 @@
 """Memory-bounded inference for huge scans (aggregated sweeps): voxel-level argmax, chunks, tiles.
 
-Three measures, each giving the predictions of the one-pass path (:func:`forward_logits` + argmax):
+Which measure applies is what the model declares in its segmentor capabilities
+(:class:`lidarseg_cli.models.api.Capabilities`), built-in or plugin alike; each gives the
+predictions of the one-pass path (:func:`forward_logits` + argmax):
 
-* **Voxel-level argmax** (MinkUNet, Cylinder3D): every point of a voxel gets that voxel's logits,
-  so the argmax is taken over the ``[V, C]`` voxel logits and only the int64 voxel prediction is
-  gathered to the points; no ``[N, C]`` point-logit tensor exists.
-* **Point chunks** (``eval.max_points``): Cylinder3D's per-point PointNet (256 channels per point)
-  runs ``max_points`` points at a time; the per-cell max-pool is accumulated across chunks (a max
-  does not depend on the order).
-* **Tiles** (``eval.max_voxels``, MinkUNet and SPVCNN): a scan with more voxels is cut into x-y
-  tiles; each tile's network pass sees the tile's voxels plus an overlap of the network's receptive
-  field (:func:`receptive_field`) in the scan's own voxel grid, and keeps the predictions of its
-  core only, so every kept prediction saw exactly the inputs it sees in one pass. The peak memory
-  of the sparse network is then that of ``max_voxels`` voxels instead of the whole scan's. A
-  smaller ``eval.tile_overlap`` (metres) allows smaller tiles, approximately (near tile borders).
+* **Voxel-level argmax** (a :class:`~lidarseg_cli.models.api.TilingSpec` with ``per_voxel``, e.g.
+  MinkUNet): every point of a voxel gets that voxel's logits, so the argmax is taken over the
+  ``[V, C]`` voxel logits and only the int64 voxel prediction is gathered to the points; no
+  ``[N, C]`` point-logit tensor exists.
+* **Point chunks** (``eval.max_points``, a :class:`~lidarseg_cli.models.api.PointChunks`, e.g.
+  Cylinder3D): the model runs its per-point layers ``max_points`` points at a time.
+* **Tiles** (``eval.max_voxels``, a ``TilingSpec``, e.g. MinkUNet and SPVCNN): a scan with more
+  voxels is cut into x-y tiles; each tile's network pass sees the tile's voxels plus an overlap of
+  the network's receptive field (:func:`receptive_field`) in the scan's own voxel grid, and keeps
+  the predictions of its core only, so every kept prediction saw exactly the inputs it sees in one
+  pass. The peak memory of the network is then that of ``max_voxels`` voxels instead of the whole
+  scan's. A smaller ``eval.tile_overlap`` (metres) allows smaller tiles, approximately (near tile
+  borders).
 
 Scans of a batch are processed one at a time on this path (the models never mix scans).
 """
@@ -32,6 +35,7 @@ from torch import nn
 from lidarseg_cli.backends.points import Voxelization
 from lidarseg_cli.data.batch import PointBatch
 from lidarseg_cli.errors import ConfigError
+from lidarseg_cli.models.api import TilingSpec, capabilities_of
 
 __all__ = [
     "TILE_CELL",
@@ -43,50 +47,27 @@ __all__ = [
     "receptive_field",
     "spvcnn_tiles",
     "supports_chunking",
+    "tiled_logits",
 ]
 
 TILE_CELL = 16
 """Tile granularity in stride-1 voxels: the coarsest stride of the MinkUNet/SPVCNN encoders."""
 
 
-def _voxel_models() -> tuple[type[nn.Module], type[nn.Module], type[nn.Module]]:
-    from lidarseg_cli.models.cylinder3d import Cylinder3D
-    from lidarseg_cli.models.minkunet import MinkUNet
-    from lidarseg_cli.models.spvcnn import SPVCNN
-
-    return MinkUNet, SPVCNN, Cylinder3D
-
-
 def supports_chunking(model: nn.Module) -> bool:
-    """Whether :func:`chunked_predict` knows ``model``: a built-in voxel segmentor (not a subclass,
-    which may change what its forward does)."""
-    return type(model) in _voxel_models()
+    """Whether :func:`chunked_predict` applies: the model declares tiling or point chunks."""
+    caps = capabilities_of(model)
+    return caps.tiling is not None or caps.point_chunks is not None
 
 
 def receptive_field(model: nn.Module) -> int | None:
-    """Conservative receptive-field radius in stride-1 voxels (``None``: the model cannot be tiled).
+    """The declared receptive-field radius in stride-1 voxels (``None``: the model does not tile)."""
+    tiling = capabilities_of(model).tiling
+    return None if tiling is None else tiling.receptive_field
 
-    Every 3³ convolution at stride ``s`` reaches ``s`` voxels further, a k=2/s=2 down- or
-    up-sampling ``2s`` (the parent cell spans ``2s`` voxels); SPVCNN adds ``3s`` per point-voxel
-    fusion at stride ``s`` (trilinear corners one cell away, the scatter-mean over the cell).
-    """
-    minkunet, spvcnn, _ = _voxel_models()
-    if not isinstance(model, (minkunet, spvcnn)):
-        return None
-    cfg = model.config
-    per_block = 2 if cfg.block == "basic" else 1  # 3³ convolutions per residual block
-    radius = 2  # the stem's two 3³ convolutions
-    stride = 1
-    for n in cfg.encoder_blocks:
-        stride *= 2
-        radius += 2 * stride + per_block * n * stride
-    for n in cfg.decoder_blocks:
-        radius += 2 * stride
-        stride //= 2
-        radius += per_block * n * stride
-    if isinstance(model, spvcnn):
-        radius += 3 * (1 + 16 + 4 + 1)  # fusions at the stem, bottleneck, decoder stage 2 and the head
-    return radius
+
+def _tiling(model: nn.Module) -> TilingSpec:
+    return capabilities_of(model).require_tiling(type(model).__name__)
 
 
 @dataclass(frozen=True)
@@ -195,11 +176,8 @@ def _inside(cells: torch.Tensor, box: tuple[int, int, int, int]) -> torch.Tensor
 
 def halo_cells(model: nn.Module, overlap_m: float | None) -> int:
     """The tiles' overlap in cells: ``overlap_m`` metres, or the receptive field when ``None``."""
-    if overlap_m is None:
-        radius = receptive_field(model)
-        assert radius is not None
-    else:
-        radius = math.ceil(overlap_m / float(model.voxel_size))
+    tiling = _tiling(model)
+    radius = tiling.receptive_field if overlap_m is None else math.ceil(overlap_m / tiling.voxel_size)
     return math.ceil(radius / TILE_CELL)
 
 
@@ -208,35 +186,17 @@ def _cells(voxels: Voxelization) -> torch.Tensor:
     return torch.div(voxels.coords[:, 1:3].long(), TILE_CELL, rounding_mode="floor")
 
 
-def minkunet_tiles(
+def tiled_logits(
     model: nn.Module, voxels: Voxelization, points: torch.Tensor, max_voxels: int, overlap_m: float | None = None
 ) -> Iterator[tuple[torch.Tensor, torch.Tensor]]:
-    """``(voxel ids, their logits)`` of each tile's core: MinkUNet passes of at most ``max_voxels`` voxels."""
-    cells = _cells(voxels)
-    for tile in plan_tiles(cells.cpu().numpy(), max_voxels, halo_cells(model, overlap_m)):
-        seen = torch.nonzero(_inside(cells, tile.window)).squeeze(1)
-        window = dataclasses.replace(
-            voxels,
-            coords=voxels.coords[seen],
-            inverse=voxels.inverse.new_empty(0),  # unused by forward_voxels
-            first=voxels.first[seen],
-            counts=voxels.counts[seen],
-        )
-        logits = model.forward_voxels(points, window)
-        keep = _inside(cells[seen], tile.core)
-        yield seen[keep], logits[keep]
+    """``(ids, their logits)`` of each tile's core: passes of at most ``max_voxels`` voxels of one scan.
 
-
-def spvcnn_tiles(
-    model: nn.Module, voxels: Voxelization, points: torch.Tensor, max_voxels: int, overlap_m: float | None = None
-) -> Iterator[tuple[torch.Tensor, torch.Tensor]]:
-    """``(point ids, their logits)`` of each tile's core: SPVCNN passes of at most ``max_voxels`` voxels.
-
-    A pass gets every point of its window's voxels (the point branch is per point, so tiles bound
-    it too); ``points`` is one scan.
+    ``voxels`` is the scan's grid (``tiling.voxelize``), ``points`` its points. A pass gets every point
+    of its window's voxels; the ids are voxel ids when the model's tiling is ``per_voxel``, else point
+    ids. A model that declares no tiling is a :class:`ConfigError`.
     """
+    tiling = _tiling(model)
     cells = _cells(voxels)
-    batch_index = torch.zeros(points.shape[0], dtype=torch.int64, device=points.device)
     for tile in plan_tiles(cells.cpu().numpy(), max_voxels, halo_cells(model, overlap_m)):
         in_window = _inside(cells, tile.window)
         members = torch.nonzero(in_window[voxels.inverse]).squeeze(1)
@@ -248,41 +208,34 @@ def spvcnn_tiles(
             first=torch.searchsorted(members, voxels.first[seen]),
             counts=voxels.counts[seen],
         )
-        logits = model.forward_points(points[members], batch_index[members], window)
-        keep = _inside(cells, tile.core)[voxels.inverse[members]]
-        yield members[keep], logits[keep]
+        logits = tiling.window_logits(points[members], window)
+        if tiling.per_voxel:
+            keep = _inside(cells[seen], tile.core)
+            yield seen[keep], logits[keep]
+        else:
+            keep = _inside(cells, tile.core)[voxels.inverse[members]]
+            yield members[keep], logits[keep]
 
 
-def _minkunet_voxel_pred(
-    model: nn.Module, scan: PointBatch, max_voxels: int | None, overlap_m: float | None
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """``(voxel predictions [V], point→voxel inverse [N])`` of MinkUNet, tiled when over the cap."""
-    voxels = model.voxelize(scan)
+minkunet_tiles = tiled_logits
+"""The per-voxel case of :func:`tiled_logits` (the name callers of the first tiled family use)."""
+spvcnn_tiles = tiled_logits
+"""The per-point case of :func:`tiled_logits` (the name callers of the point-voxel family use)."""
+
+
+def _tiled_predict(
+    tiling: TilingSpec, model: nn.Module, scan: PointBatch, max_voxels: int | None, overlap_m: float | None
+) -> torch.Tensor:
+    """Point predictions ``[N]`` of one scan through its tiling spec: one pass, or tiles when over the cap."""
+    voxels = tiling.voxelize(scan)
     if max_voxels is None or voxels.num_voxels <= max_voxels:
-        return model.forward_voxels(scan.points, voxels).argmax(dim=1), voxels.inverse
-    pred = torch.full((voxels.num_voxels,), -1, dtype=torch.int64, device=scan.points.device)
-    for index, logits in minkunet_tiles(model, voxels, scan.points, max_voxels, overlap_m):
-        pred[index] = logits.argmax(dim=1)
-    return pred, voxels.inverse
-
-
-def _spvcnn_pred(model: nn.Module, scan: PointBatch, max_voxels: int | None, overlap_m: float | None) -> torch.Tensor:
-    """Point predictions ``[N]`` of SPVCNN, tiled when over the cap."""
-    voxels = model.voxelize(scan)
-    if max_voxels is None or voxels.num_voxels <= max_voxels:
-        return model.forward_points(scan.points, scan.batch_index, voxels).argmax(dim=1)
-    pred = torch.full((scan.points.shape[0],), -1, dtype=torch.int64, device=scan.points.device)
-    for index, logits in spvcnn_tiles(model, voxels, scan.points, max_voxels, overlap_m):
-        pred[index] = logits.argmax(dim=1)
-    return pred
-
-
-def _cylinder3d_voxel_pred(
-    model: nn.Module, scan: PointBatch, max_points: int | None
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """``(cell predictions [V], point→cell inverse [N])`` with the point encoder in chunks."""
-    voxels, feats = model.voxelize(scan)
-    return model.forward_voxels(feats, voxels, max_points=max_points).argmax(dim=1), voxels.inverse
+        pred = tiling.window_logits(scan.points, voxels).argmax(dim=1)
+    else:
+        size = voxels.num_voxels if tiling.per_voxel else scan.points.shape[0]
+        pred = torch.full((size,), -1, dtype=torch.int64, device=scan.points.device)
+        for index, logits in tiled_logits(model, voxels, scan.points, max_voxels, overlap_m):
+            pred[index] = logits.argmax(dim=1)
+    return pred[voxels.inverse] if tiling.per_voxel else pred
 
 
 def chunked_predict(
@@ -293,25 +246,23 @@ def chunked_predict(
     max_voxels: int | None,
     tile_overlap: float | None = None,
 ) -> torch.Tensor:
-    """Train-id predictions ``[N]`` (int64, on the batch's device) of a built-in voxel model.
+    """Train-id predictions ``[N]`` (int64, on the batch's device) of a model that declares tiling or point chunks.
 
     Call in eval mode under ``torch.inference_mode()`` (and autocast if wanted), with ``batch`` on
-    the model's device. ``max_voxels`` tiles MinkUNet/SPVCNN scans (other models ignore it);
+    the model's device. ``max_voxels`` tiles the scans of a model with a tiling spec (which wins over
+    point chunks when a scan is over the cap); ``max_points`` bounds a point-chunk model;
     ``tile_overlap`` (metres) replaces the receptive field as the tiles' overlap.
     """
-    minkunet, spvcnn, cylinder3d = _voxel_models()
+    caps = capabilities_of(model)
+    if caps.tiling is None and caps.point_chunks is None:
+        raise ConfigError(f"{type(model).__name__} declares neither tiled nor point-chunked inference")
     out = torch.empty(batch.points.shape[0], dtype=torch.int64, device=batch.points.device)
     for b in range(batch.batch_size):
         part = batch.scan(b)
         scan = PointBatch(batch.points[part], batch.points.new_tensor([0, part.stop - part.start], dtype=torch.int64))
-        if isinstance(model, spvcnn):
-            out[part] = _spvcnn_pred(model, scan, max_voxels, tile_overlap)
-            continue
-        if isinstance(model, minkunet):
-            voxel_pred, inverse = _minkunet_voxel_pred(model, scan, max_voxels, tile_overlap)
-        elif isinstance(model, cylinder3d):
-            voxel_pred, inverse = _cylinder3d_voxel_pred(model, scan, max_points)
+        if caps.point_chunks is not None and (caps.tiling is None or max_voxels is None):
+            out[part] = caps.point_chunks.predict(scan, max_points)
         else:
-            raise TypeError(f"chunked inference does not know {type(model).__name__}")
-        out[part] = voxel_pred[inverse]
+            assert caps.tiling is not None
+            out[part] = _tiled_predict(caps.tiling, model, scan, max_voxels, tile_overlap)
     return out

@@ -50,10 +50,11 @@ def predict(
     With ``tta`` (the preset's eval section), the per-point softmax is averaged over the test-time
     augmentation views (:func:`lidarseg_cli.augmentations.tta.predict_tta`) before the argmax.
 
-    Without TTA, the built-in voxel models take the memory-bounded path of
-    :mod:`lidarseg_cli.engine.chunking` with the ``max_points`` / ``max_voxels`` / ``tile_overlap``
-    of ``limits`` (an eval section; ``None`` = the schema defaults): the same predictions as one
-    plain pass, without its ``[N, C]`` point logits and, with ``max_voxels``, in tiles.
+    Without TTA, a model that declares tiling or point chunks in its segmentor capabilities takes
+    the memory-bounded path of :mod:`lidarseg_cli.engine.chunking` with the ``max_points`` /
+    ``max_voxels`` / ``tile_overlap`` of ``limits`` (an eval section; ``None`` = the schema
+    defaults): the same predictions as one plain pass, without its ``[N, C]`` point logits and,
+    with ``max_voxels``, in tiles.
     """
     if tta is None:
         from lidarseg_cli.engine.chunking import chunked_predict, supports_chunking

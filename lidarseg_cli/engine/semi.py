@@ -36,13 +36,13 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 from torch import nn
 from torch.utils.data import Dataset
 
 from lidarseg_cli.config.schema import RunConfig, SemiConfig
 from lidarseg_cli.data.batch import IGNORE_INDEX, PointBatch, collate
 from lidarseg_cli.errors import ConfigError, DataError
+from lidarseg_cli.models.losses import supervised_loss
 
 if TYPE_CHECKING:
     from lidarseg_cli.engine.trainer import Trainer
@@ -132,9 +132,11 @@ def build_semi(config: RunConfig, train_split: Dataset[Any]) -> tuple[Dataset[An
 
 
 # -- teacher and losses ----------------------------------------------------------------------------
-def unwrap(model: nn.Module) -> nn.Module:
-    """The module inside a (Distributed)DataParallel wrapper, else ``model``."""
-    return getattr(model, "module", model)
+def unwrap(module: nn.Module) -> nn.Module:
+    """The module inside torch's (Distributed)DataParallel wrapper, else ``module`` itself."""
+    if isinstance(module, nn.parallel.DistributedDataParallel | nn.DataParallel):
+        return module.module
+    return module
 
 
 def make_teacher(student: nn.Module) -> nn.Module:
@@ -190,18 +192,6 @@ def consistency_loss(
             return student_logits.sum() * 0.0
         per_point = per_point[mask]
     return per_point.mean()
-
-
-def supervised_loss(model: nn.Module, batch: PointBatch, ignore_index: int = IGNORE_INDEX) -> torch.Tensor:
-    """The model family's own training loss (``training_loss``, else ``loss``, else CE) on a labelled batch."""
-    if hasattr(model, "training_loss"):
-        return model.training_loss(batch)
-    if batch.labels is None:
-        raise DataError("a training batch needs labels")
-    logits = model(batch)
-    if hasattr(model, "loss"):
-        return model.loss(logits, batch.labels)
-    return F.cross_entropy(logits.float(), batch.labels, ignore_index=ignore_index)
 
 
 def mix_batches(

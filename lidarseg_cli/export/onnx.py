@@ -1,29 +1,32 @@
 """ONNX export of the dense part of range-view / BEV models, and a check against onnxruntime.
 
-Protocol (:class:`OnnxExportable`): a model exposes
+A model is exported when its segmentor capabilities declare an
+:class:`~lidarseg_cli.models.api.OnnxSpec` (built-ins and plugins alike):
 
-* ``export_module() -> nn.Module`` — the part that runs on fixed-layout dense tensors (for CENet the
-  range-image network; for FRNet the whole network on points plus their frustum coordinates);
-* ``export_inputs(batch) -> tuple[Tensor, ...]`` — that module's inputs for a :class:`PointBatch`
-  (the data-side projection / voxelisation stays in Python);
-* optionally ``export_names() -> (input_names, output_names, dynamic_axes)``.
+* ``module()`` — the part that runs on fixed-layout dense tensors (for CENet the range-image
+  network; for FRNet the whole network on points plus their frustum coordinates);
+* ``inputs(batch)`` — that module's inputs for a :class:`PointBatch` (the data-side projection /
+  voxelisation stays in Python);
+* ``input_names``, ``output_names`` and ``dynamic_axes`` of the graph.
 
-The first output of the exported module is compared by :func:`check_onnx`. Export uses the
-TorchScript-based exporter (``dynamo=False``, which needs no ``onnxscript``) at opset 18, the first
-opset whose ``ScatterElements`` has a ``max`` reduction (used by FRNet's scatter-max).
+The built-ins implement the spec with ``export_module()`` / ``export_inputs(batch)`` methods, the
+:class:`OnnxExportable` protocol. The first output of the exported module is compared by
+:func:`check_onnx`. Export uses the TorchScript-based exporter (``dynamo=False``, which needs no
+``onnxscript``) at opset 18, the first opset whose ``ScatterElements`` has a ``max`` reduction (used by
+FRNet's scatter-max).
 """
 
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any, Protocol, runtime_checkable
+from typing import Protocol, runtime_checkable
 
 import numpy as np
 import torch
 from torch import nn
 
 from lidarseg_cli.data.batch import PointBatch
-from lidarseg_cli.errors import ConfigError
+from lidarseg_cli.models.api import OnnxSpec, capabilities_of
 
 __all__ = ["DEFAULT_OPSET", "OnnxExportable", "check_onnx", "export_onnx", "run_onnx"]
 
@@ -32,44 +35,34 @@ DEFAULT_OPSET = 18
 
 @runtime_checkable
 class OnnxExportable(Protocol):
-    """What a model implements to be exported (see the module docstring)."""
+    """The export methods of the built-in exportable models, behind their :class:`OnnxSpec`."""
 
     def export_module(self) -> nn.Module: ...
 
     def export_inputs(self, batch: PointBatch) -> tuple[torch.Tensor, ...]: ...
 
 
-def _names(model: Any, inputs: tuple[torch.Tensor, ...]) -> tuple[list[str], list[str], dict[str, dict[int, str]]]:
-    if hasattr(model, "export_names"):
-        ins, outs, axes = model.export_names()
-        return list(ins), list(outs), dict(axes)
-    return [f"input_{i}" for i in range(len(inputs))], ["logits"], {}
-
-
-def _require(model: Any) -> None:
-    if not isinstance(model, OnnxExportable):
-        raise ConfigError(
-            f"{type(model).__name__} cannot be exported to ONNX",
-            hint="the model needs export_module() and export_inputs(batch) (range-view and BEV models)",
-        )
+def _spec(model: nn.Module) -> OnnxSpec:
+    """The model's declared ONNX spec; a one-line :class:`ConfigError` when it declares none."""
+    return capabilities_of(model).require_onnx(type(model).__name__)
 
 
 def export_onnx(model: nn.Module, batch: PointBatch, path: str | Path, opset: int = DEFAULT_OPSET) -> Path:
-    """Export ``model.export_module()`` traced on ``model.export_inputs(batch)`` to ``path`` (eval mode)."""
-    _require(model)
+    """Export the spec's ``module()`` traced on its ``inputs(batch)`` to ``path`` (eval mode)."""
+    spec = _spec(model)
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     model.eval()
     with torch.no_grad():
-        inputs = model.export_inputs(batch)  # type: ignore[attr-defined]
-        module = model.export_module()  # type: ignore[attr-defined]
-        input_names, output_names, axes = _names(model, inputs)
+        inputs = spec.inputs(batch)
+        module = spec.module()
+        axes = {name: dict(dims) for name, dims in spec.dynamic_axes.items()}
         torch.onnx.export(
             module,
             inputs,
             str(path),
-            input_names=input_names,
-            output_names=output_names,
+            input_names=list(spec.input_names),
+            output_names=list(spec.output_names),
             dynamic_axes=axes or None,
             opset_version=opset,
             dynamo=False,
@@ -94,13 +87,13 @@ def run_onnx(path: str | Path, inputs: tuple[torch.Tensor, ...], threads: int | 
 
 def check_onnx(model: nn.Module, batch: PointBatch, path: str | Path, export: bool = True) -> float:
     """Export (unless ``export=False``) and return ``max |logits_onnxruntime − logits_torch|`` on ``batch``."""
-    _require(model)
+    spec = _spec(model)
     if export:
         export_onnx(model, batch, path)
     model.eval()
     with torch.no_grad():
-        inputs = model.export_inputs(batch)  # type: ignore[attr-defined]
-        ref = model.export_module()(*inputs)  # type: ignore[attr-defined]
+        inputs = spec.inputs(batch)
+        ref = spec.module()(*inputs)
     if isinstance(ref, list | tuple):
         ref = ref[0]
     out = run_onnx(path, inputs)[0]

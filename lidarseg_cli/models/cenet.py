@@ -15,17 +15,27 @@ Parameters sit in bias-free convolutions followed by affine BatchNorm, plus the 
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
-from typing import Any
+from typing import Annotated, Any, ClassVar, Literal
 
 import torch
 import torch.nn.functional as F
+from pydantic import Field, model_validator
 from torch import nn
 
 from lidarseg_cli.data.batch import IGNORE_INDEX, PointBatch
-from lidarseg_cli.errors import ConfigError
-from lidarseg_cli.models.api import ModelFamily
+from lidarseg_cli.models.api import (
+    Capabilities,
+    Flag,
+    Integer,
+    ModelFamily,
+    ModelOptions,
+    Number,
+    OnnxSpec,
+    RangeGeometry,
+    Segmentor,
+    check_num_classes,
+)
 from lidarseg_cli.models.knn import knn_votes
 from lidarseg_cli.models.losses import boundary_loss, cross_entropy, lovasz_softmax
 from lidarseg_cli.transforms.projection import range_projection
@@ -33,8 +43,10 @@ from lidarseg_cli.transforms.projection import range_projection
 __all__ = [
     "CENet",
     "CENetNetwork",
+    "CENetOptions",
     "ConvBNAct",
     "RangeBatch",
+    "RangeImageOptions",
     "ResidualBlock",
     "cenet_resnet34",
     "family",
@@ -169,7 +181,7 @@ class RangeBatch:
         return (self.point_batch * h + self.py) * w + self.px
 
 
-class CENet(nn.Module):
+class CENet(Segmentor, nn.Module):
     """CENet segmentor: ``forward(batch) -> [N, num_classes]`` scores for every point of the batch.
 
     In training mode the scores are the main head's logits at each point's pixel; in eval mode with
@@ -270,16 +282,25 @@ class CENet(nn.Module):
             start=torch.zeros((), device=rb.image.device),
         )
 
-    # ONNX protocol (lidarseg_cli.export.onnx): the image network, range image in → main logits out
+    def capabilities(self) -> Capabilities:
+        """The range-image geometry (``--sensor``) and ONNX export of the image network."""
+        return Capabilities(
+            range_geometry=RangeGeometry(beams=self.height, fov_up=self.fov_up, fov_down=self.fov_down),
+            onnx=OnnxSpec(
+                module=self.export_module,
+                inputs=self.export_inputs,
+                input_names=("range_image",),
+                dynamic_axes={"range_image": {0: "batch"}, "logits": {0: "batch"}},
+            ),
+        )
+
+    # ONNX export (lidarseg_cli.export.onnx): the image network, range image in → main logits out
     def export_module(self) -> nn.Module:
         """The exportable part: the image network (``[B, 5, H, W]`` → ``[B, C, H, W]``); KNN stays in PyTorch."""
         return self.net
 
     def export_inputs(self, batch: PointBatch) -> tuple[torch.Tensor, ...]:
         return (self.project(batch).image,)
-
-    def export_names(self) -> tuple[list[str], list[str], dict[str, dict[int, str]]]:
-        return ["range_image"], ["logits"], {"range_image": {0: "batch"}, "logits": {0: "batch"}}
 
     def extra_repr(self) -> str:
         return f"image={self.height}x{self.width}, fov=({self.fov_up}, {self.fov_down}), knn={self.knn}"
@@ -289,57 +310,70 @@ class CENet(nn.Module):
 # Options and registration
 
 
-def check_image_options(height: Any, width: Any, fov_up: Any, fov_down: Any, family_name: str) -> None:
-    """Validate range-image options; :class:`ConfigError` on a bad value."""
-    for name, value in (("height", height), ("width", width)):
-        if isinstance(value, bool) or not isinstance(value, int) or value <= 0 or value % 8:
-            raise ConfigError(f"{family_name} option {name} must be a positive multiple of 8, got {value!r}")
-    for name, value in (("fov_up", fov_up), ("fov_down", fov_down)):
-        if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
-            raise ConfigError(f"{family_name} option {name} must be a number of degrees, got {value!r}")
-    if not -90 <= fov_down < fov_up <= 90:
-        raise ConfigError(f"{family_name}: need -90 <= fov_down < fov_up <= 90, got ({fov_up}, {fov_down})")
+Degrees = Annotated[Number, Field(ge=-90, le=90)]
+ImageSide = Annotated[Integer, Field(gt=0, multiple_of=8)]
 
 
-_CENET_OPTIONS = {
-    "height", "width", "fov_up", "fov_down", "knn", "knn_k", "knn_search", "knn_sigma", "knn_cutoff", "loss_weights",
-}  # fmt: skip
+class RangeImageOptions(ModelOptions):
+    """The range-image geometry options shared by CENet and FRNet (rows, columns, vertical FoV)."""
+
+    height: ImageSide = 64
+    """Image rows (beams); a positive multiple of 8."""
+    width: ImageSide = 2048
+    """Image columns; a positive multiple of 8."""
+    fov_up: Degrees = 3.0
+    """Upper edge of the vertical field of view, degrees."""
+    fov_down: Degrees = -25.0
+    """Lower edge of the vertical field of view, degrees."""
+
+    @model_validator(mode="after")
+    def _fov_order(self) -> RangeImageOptions:
+        if not self.fov_down < self.fov_up:
+            raise ValueError(f"need fov_down < fov_up, got ({self.fov_up}, {self.fov_down})")
+        return self
+
+
+class CENetOptions(RangeImageOptions):
+    """CENet's ``model.options``."""
+
+    label: ClassVar[str] = "cenet"
+
+    width: Literal[512, 1024, 2048] = 2048  # type: ignore[assignment]  # WIDTHS: a narrower ImageSide
+    knn: Flag = True
+    """KNN post-processing at inference (labels of occluded points from their neighbours)."""
+    knn_k: Annotated[Integer, Field(ge=1)] = 7
+    """Neighbours voting per point (at most ``knn_search²``)."""
+    knn_search: Annotated[Integer, Field(ge=1)] = 7
+    """Odd side of the pixel window searched for neighbours."""
+    knn_sigma: Number = 1.0
+    """Gaussian σ of the range-distance weights."""
+    knn_cutoff: Number = 2.0
+    """Neighbours farther than this (metres) do not vote."""
+    loss_weights: tuple[Number, Number, Number] = (1.0, 1.5, 1.0)
+    """Weights of cross-entropy, Lovász and boundary loss per head."""
+
+    @model_validator(mode="after")
+    def _knn_window(self) -> CENetOptions:
+        if self.knn_search % 2 == 0 or self.knn_k > self.knn_search**2:
+            raise ValueError(f"need an odd knn_search and knn_k <= knn_search², got {self.knn_k}, {self.knn_search}")
+        return self
 
 
 def cenet_resnet34(num_classes: int = 19, **options: Any) -> CENet:
     """CENet with the ResNet-34 range backbone (6.78 M parameters with 19 classes)."""
-    unknown = set(options) - _CENET_OPTIONS
-    if unknown:
-        raise ConfigError(
-            f"unknown cenet option(s): {', '.join(sorted(unknown))}", hint=f"valid: {', '.join(sorted(_CENET_OPTIONS))}"
-        )
-    if isinstance(num_classes, bool) or not isinstance(num_classes, int) or num_classes < 2:
-        raise ConfigError(f"num_classes must be an integer >= 2, got {num_classes!r}")
-    height = options.get("height", 64)
-    width = options.get("width", 2048)
-    fov_up = options.get("fov_up", 3.0)
-    fov_down = options.get("fov_down", -25.0)
-    check_image_options(height, width, fov_up, fov_down, "cenet")
-    if width not in WIDTHS:
-        raise ConfigError(f"cenet option width must be one of {WIDTHS}, got {width!r}")
-    k, search = options.get("knn_k", 7), options.get("knn_search", 7)
-    if not (isinstance(search, int) and search % 2 == 1 and search > 0 and isinstance(k, int) and 1 <= k <= search**2):
-        raise ConfigError(f"cenet: need an odd knn_search and 1 <= knn_k <= knn_search², got {k!r}, {search!r}")
-    weights = options.get("loss_weights", (1.0, 1.5, 1.0))
-    if len(weights) != 3:
-        raise ConfigError("cenet option loss_weights must be [ce, lovasz, boundary]")
+    opts = CENetOptions.parse(options)
     return CENet(
-        num_classes=num_classes,
-        height=height,
-        width=width,
-        fov_up=float(fov_up),
-        fov_down=float(fov_down),
-        knn=bool(options.get("knn", True)),
-        knn_k=k,
-        knn_search=search,
-        knn_sigma=float(options.get("knn_sigma", 1.0)),
-        knn_cutoff=float(options.get("knn_cutoff", 2.0)),
-        loss_weights=tuple(float(w) for w in weights),  # type: ignore[arg-type]
+        num_classes=check_num_classes(num_classes, minimum=2),
+        height=opts.height,
+        width=opts.width,
+        fov_up=opts.fov_up,
+        fov_down=opts.fov_down,
+        knn=opts.knn,
+        knn_k=opts.knn_k,
+        knn_search=opts.knn_search,
+        knn_sigma=opts.knn_sigma,
+        knn_cutoff=opts.knn_cutoff,
+        loss_weights=opts.loss_weights,
     )
 
 
@@ -349,4 +383,5 @@ family = ModelFamily(
     variants={"resnet34": cenet_resnet34},
     description="CENet range-view segmentor (ResNet-34, 64×W range image, aux heads, KNN post-processing)",
     default_variant="resnet34",
+    options=CENetOptions,
 )

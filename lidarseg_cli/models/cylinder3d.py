@@ -16,11 +16,11 @@ logits of its voxel.
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
-from typing import Any
+from typing import Annotated, Any, ClassVar
 
 import torch
+from pydantic import Field
 from torch import nn
 
 from lidarseg_cli.backends import nn as snn
@@ -28,10 +28,19 @@ from lidarseg_cli.backends.base import SparseBackend, SparseTensor
 from lidarseg_cli.backends.points import Voxelization
 from lidarseg_cli.data.batch import IGNORE_INDEX, PointBatch
 from lidarseg_cli.errors import ConfigError, DataError
-from lidarseg_cli.models.api import ModelFamily
+from lidarseg_cli.models.api import (
+    Capabilities,
+    Integer,
+    ModelFamily,
+    ModelOptions,
+    Number,
+    PointChunks,
+    Segmentor,
+    check_num_classes,
+)
 from lidarseg_cli.models.losses import cross_entropy, lovasz_softmax
-from lidarseg_cli.models.minkunet import _BackendRef, _cap_voxels, _default_backend
 from lidarseg_cli.models.scatter import scatter_max
+from lidarseg_cli.models.sparse import SparseBackendMixin, SparseOptions, cap_voxels
 from lidarseg_cli.transforms.grids import (
     CYLINDER3D_GRID,
     CylindricalGrid,
@@ -45,7 +54,9 @@ __all__ = [
     "AsymmUpBlock",
     "Cylinder3D",
     "Cylinder3DBackbone",
+    "Cylinder3DOptions",
     "DimDecompositionContext",
+    "GridOptions",
     "PointFeatureEncoder",
     "ResContextBlock",
     "cylinder3d",
@@ -248,7 +259,7 @@ class Cylinder3DBackbone(nn.Module):
 # Segmentor
 
 
-class Cylinder3D(nn.Module):
+class Cylinder3D(SparseBackendMixin, Segmentor, nn.Module):
     """Cylindrical-partition segmentor returning logits ``[N, num_classes]`` for every point.
 
     The backend comes from the ``backend`` argument of a call, else the one given at construction,
@@ -272,18 +283,9 @@ class Cylinder3D(nn.Module):
         self.grid = grid
         self.max_voxels = max_voxels
         self.lovasz_weight = float(lovasz_weight)
-        self._backend = _BackendRef(backend)
+        self.backend = backend
         self.encoder = PointFeatureEncoder(9, (64, 128, 256), 256, feature_channels)
         self.backbone = Cylinder3DBackbone(feature_channels, num_classes, base)
-
-    @property
-    def backend(self) -> SparseBackend | None:
-        """The backend given at construction (``None``: resolved at call time)."""
-        return self._backend.backend
-
-    @backend.setter
-    def backend(self, backend: SparseBackend | None) -> None:
-        self._backend = _BackendRef(backend)
 
     def voxelize(self, batch: PointBatch) -> tuple[Voxelization, torch.Tensor]:
         """The occupied cylindrical cells of ``batch`` and the 9-d features of every point."""
@@ -306,8 +308,7 @@ class Cylinder3D(nn.Module):
         ``max_points`` bounds the point encoder's activations in eval mode (see
         :meth:`PointFeatureEncoder.forward`); the logits are the same.
         """
-        if backend is None:
-            backend = self.backend if self.backend is not None else _default_backend()
+        backend = self.resolve_backend(backend)
         feats = self.encoder(point_feats, voxels.inverse, voxels.num_voxels, chunk=max_points)
         return self.backbone(backend.sparse_tensor(voxels.coords, feats)).feats
 
@@ -319,7 +320,7 @@ class Cylinder3D(nn.Module):
     def _train_voxels(self, batch: PointBatch) -> tuple[Voxelization, torch.Tensor, torch.Tensor]:
         voxels, feats = self.voxelize(batch)
         if self.training and self.max_voxels is not None:
-            voxels, point_index = _cap_voxels(voxels, self.max_voxels)
+            voxels, point_index = cap_voxels(voxels, self.max_voxels)
             feats = feats[point_index]
         else:
             point_index = torch.arange(batch.points.shape[0], device=batch.points.device)
@@ -348,6 +349,15 @@ class Cylinder3D(nn.Module):
         labels = majority_vote(batch.labels[point_index], voxels.inverse, voxels.num_voxels)
         return self.loss(logits, labels)
 
+    def capabilities(self) -> Capabilities:
+        """Point chunks: the per-point encoder in chunks, the argmax on the cells' logits."""
+        return Capabilities(point_chunks=PointChunks(predict=self.predict_chunked))
+
+    def predict_chunked(self, scan: PointBatch, max_points: int | None) -> torch.Tensor:
+        """Train-id predictions ``[N]`` with the point encoder ``max_points`` points at a time (eval mode)."""
+        voxels, feats = self.voxelize(scan)
+        return self.forward_voxels(feats, voxels, max_points=max_points).argmax(dim=1)[voxels.inverse]
+
     def extra_repr(self) -> str:
         return f"num_classes={self.num_classes}, grid={self.grid.grid_size}"
 
@@ -355,56 +365,39 @@ class Cylinder3D(nn.Module):
 # --------------------------------------------------------------------------------------------------
 # Options and variants
 
-_OPTIONS = (
-    "grid_size",
-    "min_bound",
-    "max_bound",
-    "max_voxels",
-    "lovasz_weight",
-    "backend",
-    "voxel_size",
-)
+PositiveInt = Annotated[Integer, Field(ge=1)]
+FiniteNumber = Annotated[Number, Field(allow_inf_nan=False)]
 
 
-def _is_positive_int(value: object) -> bool:
-    return isinstance(value, int) and not isinstance(value, bool) and value >= 1
+class GridOptions(ModelOptions):
+    """The cylindrical / polar partition options (Cylinder3D, PolarNet); ``None`` keeps the family's grid."""
+
+    grid_size: tuple[PositiveInt, PositiveInt, PositiveInt] | None = None
+    """Cells along ρ, φ and z (PolarNet: z = height bins)."""
+    min_bound: tuple[FiniteNumber, FiniteNumber, FiniteNumber] | None = None
+    """Lower (ρ, φ, z) bound of the grid."""
+    max_bound: tuple[FiniteNumber, FiniteNumber, FiniteNumber] | None = None
+    """Upper (ρ, φ, z) bound of the grid."""
+    lovasz_weight: Annotated[Number, Field(ge=0)] = 1.0
+    """Weight of the Lovász-softmax term added to cross-entropy."""
+
+    def grid(self, default: CylindricalGrid) -> CylindricalGrid:
+        """The grid these options select, each unset part taken from ``default``."""
+        try:
+            return CylindricalGrid(
+                self.grid_size or default.grid_size,
+                self.min_bound or default.min_bound,
+                self.max_bound or default.max_bound,
+            )
+        except ValueError as exc:
+            raise ConfigError(f"model.options: invalid {self.label} grid: {exc}") from exc
 
 
-def _three(name: str, value: object, kind: type) -> tuple[Any, Any, Any]:
-    ok = isinstance(value, (list, tuple)) and len(value) == 3
-    if ok and kind is int:
-        ok = all(_is_positive_int(v) for v in value)  # type: ignore[union-attr]
-    elif ok:
-        ok = all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in value)  # type: ignore[union-attr]
-    if not ok:
-        raise ConfigError(f"{name} must be three {'positive integers' if kind is int else 'numbers'}, got {value!r}")
-    a, b, c = (kind(v) for v in value)  # type: ignore[union-attr]
-    return (a, b, c)
+class Cylinder3DOptions(SparseOptions, GridOptions):
+    """Cylinder3D's ``model.options``; ``voxel_size`` is accepted (the engine passes it to every voxel
+    model) and unused: the cylindrical grid sets the cells."""
 
-
-def grid_from_options(family_name: str, default: CylindricalGrid, options: dict[str, Any]) -> CylindricalGrid:
-    """The grid of ``grid_size`` / ``min_bound`` / ``max_bound`` options, defaulting to ``default``."""
-    size = _three("grid_size", options.get("grid_size", default.grid_size), int)
-    lo = _three("min_bound", options.get("min_bound", default.min_bound), float)
-    hi = _three("max_bound", options.get("max_bound", default.max_bound), float)
-    try:
-        return CylindricalGrid(size, lo, hi)
-    except ValueError as exc:
-        raise ConfigError(f"invalid {family_name} grid: {exc}") from exc
-
-
-def check_options(family_name: str, valid: Sequence[str], num_classes: object, options: dict[str, Any]) -> None:
-    """Raise :class:`ConfigError` for unknown options or a bad class count."""
-    unknown = sorted(set(options) - set(valid))
-    if unknown:
-        raise ConfigError(
-            f"unknown {family_name} option(s): {', '.join(unknown)}", hint=f"valid options: {', '.join(valid)}"
-        )
-    if not _is_positive_int(num_classes):
-        raise ConfigError(f"num_classes must be a positive integer, got {num_classes!r}")
-    weight = options.get("lovasz_weight", 1.0)
-    if isinstance(weight, bool) or not isinstance(weight, (int, float)) or not weight >= 0:
-        raise ConfigError(f"lovasz_weight must be a non-negative number, got {weight!r}")
+    label: ClassVar[str] = "Cylinder3D"
 
 
 def cylinder3d(num_classes: int = 19, **options: Any) -> Cylinder3D:
@@ -414,16 +407,13 @@ def cylinder3d(num_classes: int = 19, **options: Any) -> Cylinder3D:
     cap per scan), ``lovasz_weight`` (1.0), ``backend``; ``voxel_size`` is accepted (the engine
     passes it to every voxel model) and unused — the cylindrical grid sets the cells.
     """
-    check_options("Cylinder3D", _OPTIONS, num_classes, options)
-    max_voxels = options.get("max_voxels")
-    if max_voxels is not None and not _is_positive_int(max_voxels):
-        raise ConfigError(f"max_voxels must be a positive integer or None, got {max_voxels!r}")
+    opts = Cylinder3DOptions.parse(options)
     return Cylinder3D(
-        num_classes,
-        grid=grid_from_options("Cylinder3D", CYLINDER3D_GRID, options),
-        max_voxels=max_voxels,
-        lovasz_weight=float(options.get("lovasz_weight", 1.0)),
-        backend=options.get("backend"),
+        check_num_classes(num_classes),
+        grid=opts.grid(CYLINDER3D_GRID),
+        max_voxels=opts.max_voxels,
+        lovasz_weight=opts.lovasz_weight,
+        backend=opts.backend,
     )
 
 
@@ -431,7 +421,9 @@ family = ModelFamily(
     name="cylinder3d",
     representation="voxel",
     variants={"base": cylinder3d},
-    description="Cylindrical partition + asymmetric sparse 3D U-Net; options: " + ", ".join(_OPTIONS),
+    description="Cylindrical partition + asymmetric sparse 3D U-Net; options: "
+    + ", ".join(Cylinder3DOptions.option_names()),
     default_variant="base",
+    options=Cylinder3DOptions,
 )
 """The Cylinder3D family, registered as the ``cylinder3d`` entry point of ``lidarseg.models``."""

@@ -22,19 +22,27 @@ features, → Linear to classes (CE). Four auxiliary 1×1 frustum heads on the u
 from __future__ import annotations
 
 import itertools
-from typing import Any
+from typing import Any, ClassVar
 
 import torch
 from torch import nn
 
 from lidarseg_cli.data.batch import IGNORE_INDEX, PointBatch
-from lidarseg_cli.errors import ConfigError
-from lidarseg_cli.models.api import ModelFamily
+from lidarseg_cli.models.api import (
+    Capabilities,
+    ModelFamily,
+    Number,
+    OnnxSpec,
+    RangeGeometry,
+    Segmentor,
+    check_num_classes,
+)
 from lidarseg_cli.models.cenet import (
     STAGE_BLOCKS,
     STAGE_STRIDES,
     ConvBNAct,
-    check_image_options,
+    ImageSide,
+    RangeImageOptions,
     image_head_loss,
     make_stage,
     upsample_to,
@@ -43,7 +51,7 @@ from lidarseg_cli.models.losses import cross_entropy
 from lidarseg_cli.models.scatter import scatter_max, scatter_mean
 from lidarseg_cli.transforms.projection import pixel_coordinates, pixel_labels
 
-__all__ = ["FRNet", "FRNetBackbone", "FrustumEncoder", "PointHead", "family", "frnet_resnet34"]
+__all__ = ["FRNet", "FRNetBackbone", "FRNetOptions", "FrustumEncoder", "PointHead", "family", "frnet_resnet34"]
 
 
 def point_mlp(in_channels: int, out_channels: int) -> nn.Sequential:
@@ -200,7 +208,7 @@ class FRNetCore(nn.Module):
     export_batch_size: int = 1
 
 
-class FRNet(nn.Module):
+class FRNet(Segmentor, nn.Module):
     """FRNet segmentor: ``forward(batch) -> [N, num_classes]`` point logits for every point."""
 
     def __init__(
@@ -255,7 +263,20 @@ class FRNet(nn.Module):
             loss = loss + image_head_loss(a, target, self.aux_weights, self.ignore_index)
         return loss
 
-    # ONNX protocol (lidarseg_cli.export.onnx): the whole network with points + frustum coordinates as inputs
+    def capabilities(self) -> Capabilities:
+        """The frustum (range-image) geometry (``--sensor``) and ONNX export of the whole network."""
+        names = ("points", "py", "px", "scan")
+        return Capabilities(
+            range_geometry=RangeGeometry(beams=self.height, fov_up=self.fov_up, fov_down=self.fov_down),
+            onnx=OnnxSpec(
+                module=self.export_module,
+                inputs=self.export_inputs,
+                input_names=names,
+                dynamic_axes={n: {0: "num_points"} for n in [*names, "logits"]},
+            ),
+        )
+
+    # ONNX export (lidarseg_cli.export.onnx): the whole network with points + frustum coordinates as inputs
     def export_module(self) -> nn.Module:
         """The whole network (encoder scatter, backbone, point head) on ``(points, py, px, pb)`` tensors."""
         return self.core
@@ -265,34 +286,31 @@ class FRNet(nn.Module):
         self.core.export_batch_size = batch.batch_size
         return batch.points[:, :4].contiguous(), py, px, pb
 
-    def export_names(self) -> tuple[list[str], list[str], dict[str, dict[int, str]]]:
-        names = ["points", "py", "px", "scan"]
-        axes = {n: {0: "num_points"} for n in [*names, "logits"]}
-        return names, ["logits"], axes
-
     def extra_repr(self) -> str:
         return f"frustums={self.height}x{self.width}, fov=({self.fov_up}, {self.fov_down})"
 
 
-_FRNET_OPTIONS = {"height", "width", "fov_up", "fov_down", "aux_weights"}
+class FRNetOptions(RangeImageOptions):
+    """FRNet's ``model.options``."""
+
+    label: ClassVar[str] = "frnet"
+
+    width: ImageSide = 512
+    aux_weights: tuple[Number, Number, Number] = (1.0, 1.5, 1.0)
+    """Weights of cross-entropy, Lovász and boundary loss of each auxiliary frustum head."""
 
 
 def frnet_resnet34(num_classes: int = 19, **options: Any) -> FRNet:
     """FRNet with the depth-34 backbone (10.03 M parameters with 19 classes); 64×512 SemanticKITTI frustums."""
-    unknown = set(options) - _FRNET_OPTIONS
-    if unknown:
-        raise ConfigError(
-            f"unknown frnet option(s): {', '.join(sorted(unknown))}", hint=f"valid: {', '.join(sorted(_FRNET_OPTIONS))}"
-        )
-    if isinstance(num_classes, bool) or not isinstance(num_classes, int) or num_classes < 2:
-        raise ConfigError(f"num_classes must be an integer >= 2, got {num_classes!r}")
-    height, width = options.get("height", 64), options.get("width", 512)
-    fov_up, fov_down = options.get("fov_up", 3.0), options.get("fov_down", -25.0)
-    check_image_options(height, width, fov_up, fov_down, "frnet")
-    weights = options.get("aux_weights", (1.0, 1.5, 1.0))
-    if len(weights) != 3:
-        raise ConfigError("frnet option aux_weights must be [ce, lovasz, boundary]")
-    return FRNet(num_classes, height, width, float(fov_up), float(fov_down), tuple(float(x) for x in weights))  # type: ignore[arg-type]
+    opts = FRNetOptions.parse(options)
+    return FRNet(
+        check_num_classes(num_classes, minimum=2),
+        opts.height,
+        opts.width,
+        opts.fov_up,
+        opts.fov_down,
+        opts.aux_weights,
+    )
 
 
 family = ModelFamily(
@@ -301,4 +319,5 @@ family = ModelFamily(
     variants={"resnet34": frnet_resnet34},
     description="FRNet frustum-range segmentor (depth-34 backbone with point-frustum fusion, point head, aux heads)",
     default_variant="resnet34",
+    options=FRNetOptions,
 )

@@ -5,6 +5,8 @@
 * :func:`lovasz_softmax` — Berman et al. 2018: for each class, the per-point errors
   ``|1[y = c] − p_c|`` sorted in decreasing order, dotted with the gradient of the Lovász extension
   of the Jaccard loss; averaged over classes.
+* :func:`supervised_loss` — one training step's loss of any model: a :class:`Segmentor`'s own
+  ``training_loss``, else (a plain ``nn.Module`` stand-in) cross-entropy of its logits.
 * :func:`boundary_loss` — the BF1 boundary loss of CENet / FRNet on image-shaped logits: soft
   boundary maps by max-pooling (``theta0``), extended by a second max-pool (``theta``), boundary
   precision / recall, loss ``1 − BF1`` averaged over images and classes.
@@ -16,10 +18,13 @@ from collections.abc import Sequence
 
 import torch
 import torch.nn.functional as F
+from torch import nn
 
-from lidarseg_cli.data.batch import IGNORE_INDEX
+from lidarseg_cli.data.batch import IGNORE_INDEX, PointBatch
+from lidarseg_cli.errors import DataError
+from lidarseg_cli.models.api import Segmentor
 
-__all__ = ["boundary_loss", "cross_entropy", "lovasz_grad", "lovasz_softmax"]
+__all__ = ["boundary_loss", "cross_entropy", "lovasz_grad", "lovasz_softmax", "supervised_loss"]
 
 
 def cross_entropy(
@@ -139,3 +144,17 @@ def boundary_loss(
     recall = (pred_b_ext * gt_b).sum(-1) / (gt_b.sum(-1) + eps)
     bf1 = 2 * precision * recall / (precision + recall + eps)
     return (1.0 - bf1).mean()
+
+
+def supervised_loss(module: nn.Module, batch: PointBatch, ignore_index: int = IGNORE_INDEX) -> torch.Tensor:
+    """The loss of one labelled batch: the segmentor contract's ``training_loss``.
+
+    A plain ``nn.Module`` that is not a :class:`Segmentor` (a stand-in mapping a batch to logits)
+    is supervised by cross-entropy over the non-ignored points.
+    """
+    if isinstance(module, Segmentor):
+        return module.training_loss(batch)
+    if batch.labels is None:
+        raise DataError("a training batch needs labels")
+    logits = module(batch)
+    return F.cross_entropy(logits.float(), batch.labels, ignore_index=ignore_index)

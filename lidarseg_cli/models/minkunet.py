@@ -13,22 +13,33 @@ when its input and output channels differ (the first block of every stage).
 
 from __future__ import annotations
 
-import dataclasses
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any, ClassVar
+from typing import Annotated, Any, ClassVar
 
 import torch
 import torch.nn.functional as F
+from pydantic import Field, model_validator
 from torch import nn
 
 from lidarseg_cli.backends import nn as snn
 from lidarseg_cli.backends.base import SparseBackend, SparseTensor
 from lidarseg_cli.backends.points import Voxelization, voxelize
 from lidarseg_cli.data.batch import IGNORE_INDEX, PointBatch
-from lidarseg_cli.errors import ConfigError, DataError
-from lidarseg_cli.models.api import ModelFamily
+from lidarseg_cli.errors import DataError
+from lidarseg_cli.models.api import (
+    Capabilities,
+    Integer,
+    ModelFamily,
+    Number,
+    Segmentor,
+    TilingSpec,
+    VoxelProfile,
+    check_num_classes,
+)
 from lidarseg_cli.models.losses import cross_entropy, lovasz_softmax
+from lidarseg_cli.models.sparse import SparseBackendMixin, SparseOptions
+from lidarseg_cli.models.sparse import cap_voxels as _cap_voxels
 
 __all__ = [
     "BasicBlock",
@@ -36,6 +47,7 @@ __all__ = [
     "MinkUNet",
     "MinkUNetBackbone",
     "MinkUNetConfig",
+    "MinkUNetOptions",
     "family",
     "minkunet18_w16",
     "minkunet18_w20",
@@ -43,6 +55,7 @@ __all__ = [
     "minkunet34_w32",
     "minkunet50_w32",
     "minkunet101_w32",
+    "receptive_field",
 ]
 
 
@@ -234,62 +247,30 @@ class MinkUNetBackbone(nn.Module):
         return x
 
 
-# --------------------------------------------------------------------------------------------------
-# Training voxel cap
+def receptive_field(config: MinkUNetConfig) -> int:
+    """Conservative receptive-field radius of the backbone in stride-1 voxels (what a tile's overlap needs).
 
-
-def _cap_voxels(voxels: Voxelization, max_voxels: int) -> tuple[Voxelization, torch.Tensor]:
-    """Keep a random subset of at most ``max_voxels`` voxels per scan (torch's global RNG).
-
-    Returns the reduced grid (``inverse`` over the kept points only, voxels still sorted) and
-    ``point_index``, the original indices of the points whose voxel was kept, in increasing order.
+    Every 3³ convolution at stride ``s`` reaches ``s`` voxels further, a k=2/s=2 down- or
+    up-sampling ``2s`` (the parent cell spans ``2s`` voxels).
     """
-    coords = voxels.coords
-    counts = torch.bincount(coords[:, 0].long())
-    if counts.numel() == 0 or int(counts.max()) <= max_voxels:
-        return voxels, torch.arange(voxels.inverse.numel(), device=coords.device)
-    starts = torch.cumsum(counts, 0) - counts
-    keep = torch.zeros(coords.shape[0], dtype=torch.bool, device=coords.device)
-    for start, count in zip(starts.tolist(), counts.tolist(), strict=True):  # scans are contiguous
-        chosen = torch.randperm(count, device=coords.device)[:max_voxels] if count > max_voxels else slice(None)
-        keep[start : start + count][chosen] = True
-    new_id = torch.cumsum(keep, 0) - 1
-    point_index = torch.nonzero(keep[voxels.inverse]).squeeze(1)
-    capped = dataclasses.replace(
-        voxels,
-        coords=coords[keep],
-        inverse=new_id[voxels.inverse[point_index]],
-        first=voxels.first[keep],
-        counts=voxels.counts[keep],
-    )
-    return capped, point_index
+    per_block = 2 if config.block == "basic" else 1  # 3³ convolutions per residual block
+    radius = 2  # the stem's two 3³ convolutions
+    stride = 1
+    for n in config.encoder_blocks:
+        stride *= 2
+        radius += 2 * stride + per_block * n * stride
+    for n in config.decoder_blocks:
+        radius += 2 * stride
+        stride //= 2
+        radius += per_block * n * stride
+    return radius
 
 
 # --------------------------------------------------------------------------------------------------
 # Segmentor
 
 
-class _BackendRef:
-    """Holds a backend outside the module tree: shared (not copied) by ``deepcopy``, dropped by pickle."""
-
-    def __init__(self, backend: SparseBackend | None) -> None:
-        self.backend = backend
-
-    def __deepcopy__(self, memo: dict[int, Any]) -> _BackendRef:
-        return self
-
-    def __reduce__(self) -> tuple[type[_BackendRef], tuple[None]]:
-        return (_BackendRef, (None,))
-
-
-def _default_backend() -> SparseBackend:
-    """The backend used when none is given: the built-in native one."""
-    from lidarseg_cli.backends.native import backend
-
-    return backend
-
-
-class MinkUNet(nn.Module):
+class MinkUNet(SparseBackendMixin, Segmentor, nn.Module):
     """Voxel segmentor: voxelize → MinkUNet backbone → ``Linear`` head → logits for every point.
 
     * :meth:`forward` returns logits ``[N, num_classes]`` for *every* point of the batch, in the
@@ -327,18 +308,9 @@ class MinkUNet(nn.Module):
         scale = torch.tensor(list(input_scale) if input_scale is not None else [], dtype=torch.float32)
         self.register_buffer("input_scale", scale, persistent=False)  # rebuilt from the config, not saved
         self.variant = variant
-        self._backend = _BackendRef(backend)
+        self.backend = backend
         self.backbone = MinkUNetBackbone(config)
         self.head = nn.Linear(self.backbone.out_channels, num_classes)
-
-    @property
-    def backend(self) -> SparseBackend | None:
-        """The backend given at construction (``None``: resolved at call time)."""
-        return self._backend.backend
-
-    @backend.setter
-    def backend(self, backend: SparseBackend | None) -> None:
-        self._backend = _BackendRef(backend)
 
     def voxelize(self, batch: PointBatch) -> Voxelization:
         """The batch's voxel grid at ``voxel_size`` (floor, minus each scan's minimum; sorted)."""
@@ -352,8 +324,7 @@ class MinkUNet(nn.Module):
         self, points: torch.Tensor, voxels: Voxelization, backend: SparseBackend | None = None
     ) -> torch.Tensor:
         """Logits ``[V, num_classes]`` of the voxels, each fed the features of its first point."""
-        if backend is None:
-            backend = self.backend if self.backend is not None else _default_backend()
+        backend = self.resolve_backend(backend)
         feats = points[voxels.first, : self.config.in_channels]
         if self.input_scale.numel():
             feats = feats * self.input_scale.to(feats.dtype)
@@ -397,6 +368,21 @@ class MinkUNet(nn.Module):
         logits, point_index = self.forward_train(batch, backend)
         return self.loss(logits, batch.labels[point_index])
 
+    def capabilities(self) -> Capabilities:
+        """Tiled inference (voxel logits per window) and the voxel profiling hooks."""
+        return Capabilities(
+            tiling=TilingSpec(
+                voxel_size=self.voxel_size,
+                receptive_field=receptive_field(self.config),
+                voxelize=self.voxelize,
+                window_logits=lambda points, window: self.forward_voxels(points, window),
+                per_voxel=True,
+            ),
+            voxel_profile=VoxelProfile(
+                voxelize=self.voxelize, voxel_logits=lambda points, voxels: self.forward_voxels(points, voxels)
+            ),
+        )
+
     def extra_repr(self) -> str:
         return f"variant={self.variant!r}, num_classes={self.num_classes}, voxel_size={self.voxel_size}"
 
@@ -435,53 +421,41 @@ CONFIGS: dict[str, MinkUNetConfig] = {
 }
 """Architecture of every variant, by variant name."""
 
-_OPTIONS = ("voxel_size", "max_voxels", "lovasz_weight", "input_scale", "backend", "in_channels")
+PositiveNumber = Annotated[Number, Field(gt=0)]
 
 
-def _is_positive_int(value: object) -> bool:
-    return isinstance(value, int) and not isinstance(value, bool) and value >= 1
+class MinkUNetOptions(SparseOptions):
+    """MinkUNet's ``model.options``."""
+
+    label: ClassVar[str] = "MinkUNet"
+
+    lovasz_weight: Annotated[Number, Field(ge=0)] = 0.0
+    """Weight of the Lovász-softmax term added to cross-entropy (0: cross-entropy alone)."""
+    input_scale: list[PositiveNumber] | None = None
+    """Per-channel multipliers of the point features before the first convolution."""
+    in_channels: Annotated[Integer, Field(ge=1)] = 4
+    """Point features fed to the stem (x, y, z, intensity, ...)."""
+
+    @model_validator(mode="after")
+    def _one_scale_per_feature(self) -> MinkUNetOptions:
+        if self.input_scale is not None and len(self.input_scale) != self.in_channels:
+            raise ValueError(f"input_scale needs {self.in_channels} positive numbers (one per point feature)")
+        return self
 
 
 def _build(variant: str, num_classes: int, options: dict[str, Any]) -> MinkUNet:
-    unknown = sorted(set(options) - set(_OPTIONS))
-    if unknown:
-        raise ConfigError(
-            f"unknown MinkUNet option(s): {', '.join(unknown)}", hint=f"valid options: {', '.join(_OPTIONS)}"
-        )
-    if not _is_positive_int(num_classes):
-        raise ConfigError(f"num_classes must be a positive integer, got {num_classes!r}")
-    voxel_size = options.get("voxel_size", 0.05)
-    if isinstance(voxel_size, bool) or not isinstance(voxel_size, (int, float)) or not voxel_size > 0:
-        raise ConfigError(f"voxel_size must be a positive number of metres, got {voxel_size!r}")
-    max_voxels = options.get("max_voxels")
-    if max_voxels is not None and not _is_positive_int(max_voxels):
-        raise ConfigError(f"max_voxels must be a positive integer or None, got {max_voxels!r}")
-    lovasz_weight = options.get("lovasz_weight", 0.0)
-    if isinstance(lovasz_weight, bool) or not isinstance(lovasz_weight, (int, float)) or lovasz_weight < 0:
-        raise ConfigError(f"lovasz_weight must be a number >= 0, got {lovasz_weight!r}")
+    opts = MinkUNetOptions.parse(options)
     config = CONFIGS[variant]
-    in_channels = options.get("in_channels", config.in_channels)
-    if not _is_positive_int(in_channels):
-        raise ConfigError(f"in_channels must be a positive integer, got {in_channels!r}")
-    if in_channels != config.in_channels:
-        config = MinkUNetConfig(**{**config.__dict__, "in_channels": in_channels})
-    input_scale = options.get("input_scale")
-    if input_scale is not None and (
-        not isinstance(input_scale, (list, tuple))
-        or len(input_scale) != in_channels
-        or not all(isinstance(v, (int, float)) and not isinstance(v, bool) and v > 0 for v in input_scale)
-    ):
-        raise ConfigError(
-            f"input_scale must be {in_channels} positive numbers (one per point feature), got {input_scale!r}"
-        )
+    if opts.in_channels != config.in_channels:
+        config = MinkUNetConfig(**{**config.__dict__, "in_channels": opts.in_channels})
     return MinkUNet(
         config,
-        num_classes,
-        voxel_size=float(voxel_size),
-        max_voxels=max_voxels,
-        lovasz_weight=float(lovasz_weight),
-        input_scale=None if input_scale is None else [float(v) for v in input_scale],
-        backend=options.get("backend"),
+        check_num_classes(num_classes),
+        voxel_size=opts.voxel_size,
+        max_voxels=opts.max_voxels,
+        lovasz_weight=opts.lovasz_weight,
+        input_scale=opts.input_scale,
+        backend=opts.backend,
         variant=variant,
     )
 
@@ -527,7 +501,9 @@ family = ModelFamily(
         "50-w32": minkunet50_w32,
         "101-w32": minkunet101_w32,
     },
-    description="Sparse 3D residual U-Net on voxels (MinkowskiNet); options: " + ", ".join(_OPTIONS),
+    description="Sparse 3D residual U-Net on voxels (MinkowskiNet); options: "
+    + ", ".join(MinkUNetOptions.option_names()),
     default_variant="34-w32",
+    options=MinkUNetOptions,
 )
 """The MinkUNet family, registered as the ``minkunet`` entry point of ``lidarseg.models``."""

@@ -12,16 +12,17 @@ Supervision is on the occupied 3D cells (majority-vote labels), cross-entropy + 
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Annotated, Any, ClassVar
 
 import torch
 import torch.nn.functional as F
+from pydantic import Field
 from torch import nn
 
 from lidarseg_cli.data.batch import IGNORE_INDEX, PointBatch
-from lidarseg_cli.errors import ConfigError, DataError
-from lidarseg_cli.models.api import ModelFamily
-from lidarseg_cli.models.cylinder3d import PointFeatureEncoder, check_options, grid_from_options
+from lidarseg_cli.errors import DataError
+from lidarseg_cli.models.api import Capabilities, ModelFamily, Number, OnnxSpec, Segmentor, check_num_classes
+from lidarseg_cli.models.cylinder3d import GridOptions, PointFeatureEncoder
 from lidarseg_cli.models.losses import cross_entropy, lovasz_softmax
 from lidarseg_cli.transforms.grids import (
     POLARNET_GRID,
@@ -36,6 +37,7 @@ __all__ = [
     "CircularConv2d",
     "PolarNet",
     "PolarNetExport",
+    "PolarNetOptions",
     "circular_pad",
     "family",
     "polarnet",
@@ -119,7 +121,7 @@ class BEVUNet(nn.Module):
         return self.outc(self.dropout(x))
 
 
-class PolarNet(nn.Module):
+class PolarNet(Segmentor, nn.Module):
     """Polar-BEV segmentor returning logits ``[N, num_classes]`` for every point.
 
     ``grid`` sets the BEV cells (``grid_size[:2]``) and the height bins (``grid_size[2]``); the
@@ -211,11 +213,17 @@ class PolarNet(nn.Module):
         with torch.no_grad():
             return self.project(batch)
 
-    def export_names(self) -> tuple[list[str], list[str], dict[str, dict[int, str]]]:
-        """ONNX input/output names, with the point axis dynamic."""
+    def capabilities(self) -> Capabilities:
+        """ONNX export of the whole network on points (the polar projection stays in Python)."""
         points = {0: "points"}
-        axes = {"features": points, "bev_index": points, "height": points, "logits": points}
-        return ["features", "bev_index", "height"], ["logits"], axes
+        return Capabilities(
+            onnx=OnnxSpec(
+                module=self.export_module,
+                inputs=self.export_inputs,
+                input_names=("features", "bev_index", "height"),
+                dynamic_axes={"features": points, "bev_index": points, "height": points, "logits": points},
+            )
+        )
 
     def extra_repr(self) -> str:
         return f"num_classes={self.num_classes}, grid={self.grid.grid_size}"
@@ -247,7 +255,13 @@ class PolarNetExport(nn.Module):
         return model.grid_logits(image)[bev_index, height]
 
 
-_OPTIONS = ("grid_size", "min_bound", "max_bound", "dropout", "lovasz_weight")
+class PolarNetOptions(GridOptions):
+    """PolarNet's ``model.options``."""
+
+    label: ClassVar[str] = "PolarNet"
+
+    dropout: Annotated[Number, Field(ge=0, lt=1)] = 0.5
+    """Dropout before the U-Net's 1×1 output convolution."""
 
 
 def polarnet(num_classes: int = 19, **options: Any) -> PolarNet:
@@ -256,15 +270,12 @@ def polarnet(num_classes: int = 19, **options: Any) -> PolarNet:
     Options: ``grid_size`` ``[ρ, φ, height bins]``, ``min_bound``, ``max_bound``, ``dropout`` (0.5),
     ``lovasz_weight`` (1.0).
     """
-    check_options("PolarNet", _OPTIONS, num_classes, options)
-    dropout = options.get("dropout", 0.5)
-    if isinstance(dropout, bool) or not isinstance(dropout, (int, float)) or not 0 <= dropout < 1:
-        raise ConfigError(f"dropout must be in [0, 1), got {dropout!r}")
+    opts = PolarNetOptions.parse(options)
     return PolarNet(
-        num_classes,
-        grid=grid_from_options("PolarNet", POLARNET_GRID, options),
-        dropout=float(dropout),
-        lovasz_weight=float(options.get("lovasz_weight", 1.0)),
+        check_num_classes(num_classes),
+        grid=opts.grid(POLARNET_GRID),
+        dropout=opts.dropout,
+        lovasz_weight=opts.lovasz_weight,
     )
 
 
@@ -272,7 +283,8 @@ family = ModelFamily(
     name="polarnet",
     representation="bev",
     variants={"base": polarnet},
-    description="Polar bird's-eye-view grid + circular 2D U-Net; options: " + ", ".join(_OPTIONS),
+    description="Polar bird's-eye-view grid + circular 2D U-Net; options: " + ", ".join(PolarNetOptions.option_names()),
     default_variant="base",
+    options=PolarNetOptions,
 )
 """The PolarNet family, registered as the ``polarnet`` entry point of ``lidarseg.models``."""

@@ -20,28 +20,40 @@ zero weight and the rest are renormalised.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
+from typing import Annotated, Any, ClassVar
 
 import torch
+from pydantic import Field
 from torch import nn
 
 from lidarseg_cli.backends.base import SparseBackend, SparseTensor
 from lidarseg_cli.backends.points import Voxelization, devoxelize_trilinear, pack_keys, voxelize
 from lidarseg_cli.data.batch import PointBatch
 from lidarseg_cli.errors import ConfigError, DataError
-from lidarseg_cli.models.api import ModelFamily
+from lidarseg_cli.models.api import Capabilities, ModelFamily, Number, Segmentor, TilingSpec, check_num_classes
 from lidarseg_cli.models.losses import cross_entropy
-from lidarseg_cli.models.minkunet import (
-    CONFIGS,
-    MinkUNetBackbone,
-    MinkUNetConfig,
-    _BackendRef,
-    _cap_voxels,
-    _default_backend,
-)
+from lidarseg_cli.models.minkunet import CONFIGS, MinkUNetBackbone, MinkUNetConfig, receptive_field
 from lidarseg_cli.models.scatter import scatter_mean
+from lidarseg_cli.models.sparse import SparseBackendMixin, SparseOptions, cap_voxels
 
-__all__ = ["SPVCNN", "PointContext", "family", "point_mlp", "spvcnn_w16", "spvcnn_w20", "spvcnn_w32"]
+__all__ = [
+    "FUSION_REACH",
+    "SPVCNN",
+    "PointContext",
+    "SPVCNNOptions",
+    "family",
+    "point_mlp",
+    "spvcnn_w16",
+    "spvcnn_w20",
+    "spvcnn_w32",
+]
+
+FUSION_REACH = 3 * (1 + 16 + 4 + 1)
+"""Receptive field a point-voxel fusion adds, in stride-1 voxels, summed over the four fusions.
+
+A fusion at stride ``s`` reaches ``3s`` voxels (trilinear corners one cell away, the scatter-mean
+over the cell); SPVCNN fuses at the stem (1), the bottleneck (16), decoder stage 2 (4) and the head (1).
+"""
 
 
 def point_mlp(in_channels: int, out_channels: int) -> nn.Sequential:
@@ -93,7 +105,7 @@ def point_to_voxel(x: SparseTensor, point_feats: torch.Tensor, ctx: PointContext
     return x.replace(scatter_mean(point_feats, ctx.level_index(x), x.num_sites))
 
 
-class SPVCNN(nn.Module):
+class SPVCNN(SparseBackendMixin, Segmentor, nn.Module):
     """Point-voxel segmentor: logits ``[N, num_classes]`` for every point, from point features.
 
     :meth:`forward` covers every point; :meth:`forward_train` applies the training voxel cap
@@ -120,7 +132,7 @@ class SPVCNN(nn.Module):
         self.voxel_size = float(voxel_size)
         self.max_voxels = max_voxels
         self.variant = variant
-        self._backend = _BackendRef(backend)
+        self.backend = backend
         self.backbone = MinkUNetBackbone(config)
         bottleneck, dec2, last = config.encoder_channels[-1], config.decoder_channels[1], config.decoder_channels[-1]
         self.point_transforms = nn.ModuleList(
@@ -128,15 +140,6 @@ class SPVCNN(nn.Module):
         )
         self.dropout = nn.Dropout(dropout)
         self.head = nn.Linear(last, num_classes)
-
-    @property
-    def backend(self) -> SparseBackend | None:
-        """The backend given at construction (``None``: resolved at call time)."""
-        return self._backend.backend
-
-    @backend.setter
-    def backend(self, backend: SparseBackend | None) -> None:
-        self._backend = _BackendRef(backend)
 
     def voxelize(self, batch: PointBatch) -> Voxelization:
         """The batch's voxel grid at ``voxel_size`` (floor, minus each scan's minimum; sorted)."""
@@ -161,8 +164,7 @@ class SPVCNN(nn.Module):
         backend: SparseBackend | None = None,
     ) -> torch.Tensor:
         """Logits ``[N, num_classes]`` of ``points`` (one row per point of ``voxels.inverse``)."""
-        if backend is None:
-            backend = self.backend if self.backend is not None else _default_backend()
+        backend = self.resolve_backend(backend)
         ctx = PointContext(points[:, :3], batch_index, voxels)
         feats = scatter_mean(points[:, : self.config.in_channels].float(), voxels.inverse, voxels.num_voxels)
         net = self.backbone
@@ -194,7 +196,7 @@ class SPVCNN(nn.Module):
         voxels = self.voxelize(batch)
         batch_index = batch.batch_index
         if self.training and self.max_voxels is not None:
-            voxels, point_index = _cap_voxels(voxels, self.max_voxels)
+            voxels, point_index = cap_voxels(voxels, self.max_voxels)
         else:
             point_index = torch.arange(batch.points.shape[0], device=batch.points.device)
         return self.forward_points(batch.points[point_index], batch_index[point_index], voxels, backend), point_index
@@ -210,41 +212,45 @@ class SPVCNN(nn.Module):
         logits, point_index = self.forward_train(batch, backend)
         return self.loss(logits, batch.labels[point_index])
 
+    def capabilities(self) -> Capabilities:
+        """Tiled inference: a window's pass gets every point of its voxels and returns their logits."""
+        return Capabilities(
+            tiling=TilingSpec(
+                voxel_size=self.voxel_size,
+                receptive_field=receptive_field(self.config) + FUSION_REACH,
+                voxelize=self.voxelize,
+                window_logits=self._window_logits,
+                per_voxel=False,
+            )
+        )
+
+    def _window_logits(self, points: torch.Tensor, window: Voxelization) -> torch.Tensor:
+        """Logits of one scan's ``points`` (a tile's) over their grid ``window``."""
+        batch_index = torch.zeros(points.shape[0], dtype=torch.int64, device=points.device)
+        return self.forward_points(points, batch_index, window)
+
     def extra_repr(self) -> str:
         return f"variant={self.variant!r}, num_classes={self.num_classes}, voxel_size={self.voxel_size}"
 
 
-_OPTIONS = ("voxel_size", "max_voxels", "dropout", "backend")
+class SPVCNNOptions(SparseOptions):
+    """SPVCNN's ``model.options``."""
 
+    label: ClassVar[str] = "SPVCNN"
 
-def _is_positive_int(value: object) -> bool:
-    return isinstance(value, int) and not isinstance(value, bool) and value >= 1
+    dropout: Annotated[Number, Field(ge=0, lt=1)] = 0.3
+    """Dropout on the voxel features after each point-voxel fusion."""
 
 
 def _build(variant: str, num_classes: int, options: dict[str, Any]) -> SPVCNN:
-    unknown = sorted(set(options) - set(_OPTIONS))
-    if unknown:
-        raise ConfigError(
-            f"unknown SPVCNN option(s): {', '.join(unknown)}", hint=f"valid options: {', '.join(_OPTIONS)}"
-        )
-    if not _is_positive_int(num_classes):
-        raise ConfigError(f"num_classes must be a positive integer, got {num_classes!r}")
-    voxel_size = options.get("voxel_size", 0.05)
-    if isinstance(voxel_size, bool) or not isinstance(voxel_size, (int, float)) or not voxel_size > 0:
-        raise ConfigError(f"voxel_size must be a positive number of metres, got {voxel_size!r}")
-    max_voxels = options.get("max_voxels")
-    if max_voxels is not None and not _is_positive_int(max_voxels):
-        raise ConfigError(f"max_voxels must be a positive integer or None, got {max_voxels!r}")
-    dropout = options.get("dropout", 0.3)
-    if isinstance(dropout, bool) or not isinstance(dropout, (int, float)) or not 0 <= dropout < 1:
-        raise ConfigError(f"dropout must be in [0, 1), got {dropout!r}")
+    opts = SPVCNNOptions.parse(options)
     return SPVCNN(
         CONFIGS[f"18-{variant}"],
-        num_classes,
-        voxel_size=float(voxel_size),
-        max_voxels=max_voxels,
-        dropout=float(dropout),
-        backend=options.get("backend"),
+        check_num_classes(num_classes),
+        voxel_size=opts.voxel_size,
+        max_voxels=opts.max_voxels,
+        dropout=opts.dropout,
+        backend=opts.backend,
         variant=variant,
     )
 
@@ -268,7 +274,9 @@ family = ModelFamily(
     name="spvcnn",
     representation="voxel",
     variants={"w16": spvcnn_w16, "w20": spvcnn_w20, "w32": spvcnn_w32},
-    description="Sparse point-voxel CNN (MinkUNet-18 + point branch); options: " + ", ".join(_OPTIONS),
+    description="Sparse point-voxel CNN (MinkUNet-18 + point branch); options: "
+    + ", ".join(SPVCNNOptions.option_names()),
     default_variant="w32",
+    options=SPVCNNOptions,
 )
 """The SPVCNN family, registered as the ``spvcnn`` entry point of ``lidarseg.models``."""

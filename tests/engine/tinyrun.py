@@ -15,6 +15,7 @@ from lidarseg_cli.config.schema import RunConfig
 from lidarseg_cli.data.batch import IGNORE_INDEX, PointBatch
 from lidarseg_cli.engine.build import LabelSpace, RunParts
 from lidarseg_cli.engine.trainer import Hook, Trainer
+from lidarseg_cli.models.api import Segmentor
 
 CLASSES = ("a", "b", "c", "d")
 LABELS = LabelSpace(
@@ -53,7 +54,7 @@ class TinyScans(Dataset[dict[str, Any]]):
         return self.items[index]
 
 
-class TinyMLP(nn.Module):
+class TinyMLP(Segmentor, nn.Module):
     """Per-point MLP; with ``extra_logit`` it has one more output than classes (an "ignore" logit)."""
 
     def __init__(self, num_classes: int = 4, extra_logit: bool = False, dropout: float = 0.1) -> None:
