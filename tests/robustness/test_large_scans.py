@@ -228,3 +228,20 @@ def test_the_training_voxel_cap_bounds_every_scan_of_a_huge_batch(
         del native.sparse_tensor
     assert len(sites) == 1 and torch.bincount(sites[0].long()).tolist() == [cap, cap]
     assert bool(torch.isfinite(loss))
+
+
+def test_a_plugin_model_that_declares_tiling_gets_tiled_inference_equal_to_one_pass() -> None:
+    """The example plugin's ``tinyvoxel`` net declares a TilingSpec: predict() tiles it like a built-in."""
+    from lidarseg_example.models import voxel_family  # the plugin's family object, as its entry point names it
+
+    torch.manual_seed(0)
+    model = far_reaching(voxel_family.create("base", num_classes=19, voxel_size=0.1, backend=native))
+    assert supports_chunking(model) and receptive_field(model) == 2
+    batch = one_scan(real_points(0, keep=0.5))
+    plain = forward_logits(model, batch, CPU).argmax(dim=1)
+    voxels = model.voxelize(batch)
+    cap = int(voxels.num_voxels * 0.6)
+    passes = windows_seen(model, "forward_voxels")
+    tiled = predict(model, batch, CPU, limits=EvalConfig(max_voxels=cap))
+    assert len(passes) >= 2 and max(passes) <= cap  # the one-pass reference ran before the recording
+    assert torch.equal(tiled, plain)
