@@ -157,3 +157,29 @@ def test_preset_trains_one_step(name: str, tiny_root: Path) -> None:
     params = [p for p in trainer.model.parameters() if p.requires_grad]
     with_grad = sum(p.numel() for p in params if p.grad is not None and bool(p.grad.abs().sum() > 0))
     assert with_grad / sum(p.numel() for p in params) > 0.9, "most parameters must receive a gradient"
+
+
+def test_polarnet_loss_covers_its_full_grid() -> None:
+    """The zoo runs PolarNet on a small BEV grid; its loss must also index the preset's 480 x 360 cells.
+
+    Cells beyond rho index 364 (~39 m) exceeded the native backend's packable coordinate range when
+    the flat BEV index was voxelized. The BEV network is stubbed with a zero table (its cost is not
+    what this checks); the loss then is exactly ln(num_classes) per occupied cell.
+    """
+    from lidarseg_cli.data.batch import collate
+
+    shipped = resolve("polarnet-semantickitti", registry=REGISTRY).config
+    model = build_model(shipped, 19, None)
+    rho, phi, heights = shipped.model.options["grid_size"]
+    model.bev_features = lambda *args: None  # type: ignore[method-assign]
+    model.grid_logits = lambda _: torch.zeros(rho * phi, heights, 19, requires_grad=True)  # type: ignore[method-assign]
+    model.lovasz_weight = 0.0
+    rng = np.random.default_rng(0)
+    ranges = np.concatenate([np.full(50, 48.0), rng.uniform(3.5, 49.5, 150)])
+    angles = rng.uniform(-np.pi, np.pi, ranges.size)
+    points = np.stack(
+        [ranges * np.cos(angles), ranges * np.sin(angles), rng.uniform(-2, 1, ranges.size), np.zeros_like(ranges)], 1
+    )
+    batch = collate([{"points": points.astype(np.float32), "labels": rng.integers(0, 19, ranges.size)}])
+    loss = model.training_loss(batch)
+    assert loss.item() == pytest.approx(math.log(19), rel=1e-5)
