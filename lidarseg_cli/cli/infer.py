@@ -252,7 +252,7 @@ def _predict_files(
             entry.update(intensity_field=cloud.intensity_field, intensity_scale=cloud.intensity_scale)
         else:
             points = read_kitti_scan(ScanRef(scan.scan_id, scan.path, None), allow_nonfinite=not run.strict).points
-        pred, skipped = _predict_finite(restored, points, scan.scan_id, str(scan.path), run.amp, tta_cfg, tta_stats)
+        pred, skipped = _predict(restored, points, scan.scan_id, str(scan.path), run.amp, tta_cfg, tta_stats)
         if skipped:
             entry["nonfinite_points"] = skipped
             nonfinite_points += skipped
@@ -391,7 +391,7 @@ def _nuscenes_submission(
     for i, ref in enumerate(refs):
         token = nuscenes.sample_data_token(ref.scan_id)
         points = nuscenes.read_nuscenes_scan(ScanRef(ref.scan_id, ref.points, None)).points
-        pred = _predict(restored, points, ref.scan_id, str(ref.points), run.amp, tta_cfg, tta_stats)
+        pred, _ = _predict(restored, points, ref.scan_id, str(ref.points), run.amp, tta_cfg, tta_stats)
         target = writer.add(token, pred)
         if render is not None:
             render_bev(points, pred, labels.palette or (), render / f"{token}.png")
@@ -487,38 +487,26 @@ def _predict(
     amp: bool,
     tta_cfg: Any,
     tta_stats: dict[str, Any],
-) -> np.ndarray:
-    from lidarseg_cli.data.batch import collate
-    from lidarseg_cli.engine.evaluation import predict
-
-    batch = collate([{"points": points, "labels": None, "scan_id": scan_id, "path": path}])
-    return predict(restored.model, batch, restored.device, amp, tta_cfg, tta_stats, limits=restored.config.eval).numpy()
-
-
-def _predict_finite(
-    restored: Restored,
-    points: np.ndarray,
-    scan_id: str,
-    path: str,
-    amp: bool,
-    tta_cfg: Any,
-    tta_stats: dict[str, Any],
 ) -> tuple[np.ndarray, int]:
-    """Predictions of every point (-1 for points with non-finite coordinates, which the model never sees;
-    written as 0, unlabelled) and the number of such points."""
+    """Predictions of every point, and how many had non-finite coordinates: those the model never sees,
+    and they get -1 (written as 0, unlabelled; 255 in npy)."""
     import numpy as np
 
+    from lidarseg_cli.data.batch import collate
+    from lidarseg_cli.engine.evaluation import predict
     from lidarseg_cli.engine.predictions import finite_rows
 
     finite = finite_rows(points)
-    if finite is None:
-        return _predict(restored, points, scan_id, path, amp, tta_cfg, tta_stats), 0
+    clean = points
+    if finite is not None:
+        clean = np.ascontiguousarray(points[finite])
+        clean[:, 3] = np.where(np.isfinite(clean[:, 3]), clean[:, 3], 0.0)
     pred = np.full(points.shape[0], -1, dtype=np.int64)
-    clean = np.ascontiguousarray(points[finite])
-    clean[:, 3] = np.where(np.isfinite(clean[:, 3]), clean[:, 3], 0.0)
     if clean.shape[0]:
-        pred[finite] = _predict(restored, clean, scan_id, path, amp, tta_cfg, tta_stats)
-    return pred, int((~finite).sum())
+        batch = collate([{"points": clean, "labels": None, "scan_id": scan_id, "path": path}])
+        out = predict(restored.model, batch, restored.device, amp, tta_cfg, tta_stats, limits=restored.config.eval)
+        pred[slice(None) if finite is None else finite] = out.numpy()
+    return pred, 0 if finite is None else int((~finite).sum())
 
 
 def _progress(log: Console, as_json: bool, i: int, n: int, scan_id: str, points: int, started: float) -> None:
