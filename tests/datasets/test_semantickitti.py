@@ -166,7 +166,7 @@ def test_missing_label_file(tmp_path: Path) -> None:
         read_kitti_scan(refs[1])
 
 
-def test_bad_roots(tmp_path: Path) -> None:
+def test_bad_roots(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     with pytest.raises(DataError, match="does not exist"):
         check_root(tmp_path / "nope")
     (tmp_path / "data").mkdir()
@@ -179,8 +179,17 @@ def test_bad_roots(tmp_path: Path) -> None:
     assert str(tmp_path / "kitti") in exc.value.one_line()
     with pytest.raises(DataError, match="sequences/ folder itself"):
         check_root(tmp_path / "kitti" / "sequences")
-    with pytest.raises(DataError, match="no SemanticKITTI root configured"):
+    (tmp_path / "empty").mkdir()
+    monkeypatch.chdir(tmp_path / "empty")
+    monkeypatch.delenv("LIDARSEG_DATA", raising=False)
+    with pytest.raises(DataError, match=r"no semantickitti data found; looked at .*\./data/semantickitti"):
         dataset.resolve_root(DatasetConfig(name="semantickitti"))
+    (tmp_path / "empty" / "data").symlink_to(tmp_path / "kitti" / "..")  # ./data/kitti is not ./data/semantickitti
+    with pytest.raises(DataError, match="no semantickitti data found"):
+        dataset.resolve_root(DatasetConfig(name="semantickitti"))
+    monkeypatch.setenv("LIDARSEG_DATA", str(tmp_path))
+    (tmp_path / "semantickitti").symlink_to(tmp_path / "kitti")
+    assert dataset.resolve_root(DatasetConfig(name="semantickitti")) == tmp_path / "semantickitti"
 
 
 def test_misnamed_velodyne_dir(tmp_path: Path) -> None:
