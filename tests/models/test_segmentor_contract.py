@@ -232,3 +232,19 @@ def test_the_cli_reports_a_bad_option_with_its_dotted_path(tmp_path: Path) -> No
     assert res.returncode == 3, res.stderr
     assert "model.options.bogus: unknown MinkUNet option" in res.stderr
     assert "Traceback" not in res.stderr
+
+
+def test_profile_reaches_a_plugin_family_through_its_declared_hooks(fake_site: Path) -> None:
+    """A third-party voxel family (the example tinyvoxel, under another entry-point name) is profiled like MinkUNet."""
+    from helpers import make_fake_distribution
+
+    from lidarseg_cli.bench.profile import profile_model
+
+    entry = {"lidarseg.models": {"tinyvoxel-probe": "lidarseg_example.models:voxel_family"}}
+    make_fake_distribution(fake_site, "lidarseg-probe", "1.0", entry)
+    config = resolve("minkunet-18-w16", ["model.family=tinyvoxel-probe", "model.variant=base"]).config
+    doc = profile_model(config, None, voxel_size=0.3, repeats=1, warmup=1)
+    assert doc["family"] == "tinyvoxel-probe" and doc["scan"]["voxels"] > 0
+    convs = [layer for layer in doc["layers"] if layer["type"] == "Conv3d"]
+    assert len(convs) == 2 and all(layer["pairs"] >= doc["scan"]["voxels"] for layer in convs)
+    assert doc["memory"]["train_step"]["peak_mb"] > 0
