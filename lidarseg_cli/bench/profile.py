@@ -201,7 +201,7 @@ def profile_model(
         }
         if name in pairs:
             entry["pairs"] = pairs[name]
-        if module is not None and hasattr(module, "extra_repr"):
+        if module is not None:
             entry["detail"] = module.extra_repr()
         layers.append(entry)
     by_type: dict[str, dict[str, float]] = {}

@@ -477,12 +477,14 @@ def wrap(ctx: DistContext, model: nn.Module, loss: Callable[[Any], torch.Tensor]
     """``DistributedDataParallel`` around ``loss(batch)``; it broadcasts rank 0's weights on creation."""
     from torch.nn.parallel import DistributedDataParallel
 
+    from lidarseg_cli.models.api import capabilities_of
+
     with translated(ctx, "while synchronising the initial weights"):
         return DistributedDataParallel(
             _LossModule(model, loss),
             device_ids=None,  # the batch is moved by the trainer; the model lives on one device
-            # a model whose loss leaves parameters unused on some steps sets this attribute to True
-            find_unused_parameters=bool(getattr(model, "ddp_find_unused_parameters", False)),
+            # a model whose loss leaves parameters unused on some steps declares it in its capabilities
+            find_unused_parameters=capabilities_of(model).ddp_unused_parameters,
         )
 
 
