@@ -30,7 +30,6 @@ from pathlib import Path
 from typing import Any
 
 import torch
-import torch.nn.functional as F
 from torch import nn
 
 from lidarseg_cli.backends.base import WEIGHT_LAYOUT
@@ -44,6 +43,7 @@ from lidarseg_cli.engine.evaluation import autocast, confusion_over, reduce_conf
 from lidarseg_cli.engine.loader import TrainLoader, eval_loader, rank_seed, rank_shard
 from lidarseg_cli.errors import ConfigError, DataError, DistributedError, LidarsegError
 from lidarseg_cli.metrics.confusion import SegMetrics, compute_metrics
+from lidarseg_cli.models.losses import supervised_loss
 
 LAST = "last.pt"
 BEST = "best.pt"
@@ -408,15 +408,8 @@ class Trainer:
         self._tb = SummaryWriter(log_dir=str(self.work_dir / "tensorboard"))
 
     def _loss(self, batch: PointBatch) -> torch.Tensor:
-        model = self.model
-        if hasattr(model, "training_loss"):
-            return model.training_loss(batch)
-        logits = model(batch)
-        if batch.labels is None:
-            raise DataError("a training batch needs labels")
-        if hasattr(model, "loss"):
-            return model.loss(logits, batch.labels)
-        return F.cross_entropy(logits.float(), batch.labels, ignore_index=self.labels.ignore_index)
+        """The model's supervised loss (the segmentor contract's ``training_loss``)."""
+        return supervised_loss(self.model, batch, self.labels.ignore_index)
 
     def _step_loss(self, batch: PointBatch) -> torch.Tensor:
         """The loss of one training batch (what DistributedDataParallel runs as its forward)."""
