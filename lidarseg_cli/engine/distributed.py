@@ -19,6 +19,11 @@ batch or loss failed (e.g. an empty scan) reports it there, so every rank stops 
 with one line naming the failing rank. A rank that died or hangs makes the collectives of the
 others fail (connection closed) or time out; :func:`translated` turns that into a one-line
 :class:`~lidarseg_cli.errors.DistributedError` (exit code 7).
+
+Teardown: a rank that joined a group and gave :func:`shutdown` its exit status ends with
+``os._exit`` at its last ``atexit`` step instead of the interpreter's finalization, during which a
+gloo worker thread still releasing a collective's tensors would abort the process (see
+:func:`shutdown`). Threads: ranks on one machine share its cores (:func:`resolve_threads`).
 """
 
 from __future__ import annotations
