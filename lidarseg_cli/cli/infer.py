@@ -11,22 +11,21 @@ import typer
 
 from lidarseg_cli.cli.options import BackendOption, CheckpointOption, DeviceOption, JsonOption, SetOption
 from lidarseg_cli.cli.output import emit_json, stderr
-from lidarseg_cli.errors import DataError, UsageError
+from lidarseg_cli.errors import UsageError
 
 if TYPE_CHECKING:
-    import numpy as np
+    from collections.abc import Callable
+
     from rich.console import Console
 
+    from lidarseg_cli.engine.inference import Inference
     from lidarseg_cli.engine.predictions import ScanInput
     from lidarseg_cli.engine.restore import Restored
-    from lidarseg_cli.io.pointclouds import PointCloud
     from lidarseg_cli.io.sensors import SensorSpec
 
 SCHEMA = "lidarseg.infer/1"
 FORMATS = ("label", "npy")
 SUBMISSIONS = ("zip", "nuscenes")
-KEEP_POINTS = 20_000_000
-"""Custom point clouds decoded by the up-front check are kept for prediction up to this many points in all."""
 
 
 def infer(
@@ -183,11 +182,17 @@ class _Run:
     tta: bool
     strict: bool = False
 
-    def restore(self) -> Restored:
-        from lidarseg_cli.engine.restore import restore
+    def open(self) -> Inference:
+        from lidarseg_cli.engine.inference import Inference
 
-        return restore(
-            self.checkpoint, overrides=self.overrides, backend=self.backend, device=self.device, amp=self.amp
+        return Inference.open(
+            self.checkpoint,
+            overrides=self.overrides,
+            backend=self.backend,
+            device=self.device,
+            amp=self.amp,
+            tta=self.tta,
+            strict=self.strict,
         )
 
 
@@ -205,82 +210,51 @@ def _predict_files(
     render: Path | None,
     as_json: bool,
 ) -> None:
-    from lidarseg_cli.datasets.base import ScanRef, read_kitti_scan
-    from lidarseg_cli.engine.predictions import (
-        check_targets,
-        encode_labels,
-        expand_inputs,
-        prediction_path,
-        record_outputs,
-        refuse_overwrites,
-        render_bev,
-        write_atomic,
-        write_submission,
-    )
+    from lidarseg_cli.engine.inference import check_clouds, predict_files
+    from lidarseg_cli.engine.predictions import check_targets, expand_inputs, prediction_path, refuse_overwrites
 
     scans = expand_inputs(inputs)
     targets = [prediction_path(out, s, fmt) for s in scans]
     check_targets(scans, targets)
     renders = [] if render is None else [render / _render_name(s) for s in scans]
-    zip_target = [] if submission is None else [(out or Path("predictions")) / "submission.zip"]
+    submission_out = None if submission is None else (out or Path("predictions"))
+    zip_target = [] if submission_out is None else [submission_out / "submission.zip"]
     refuse_overwrites([*targets, *renders, *zip_target])
     if submission is not None and not any(s.sequence is not None for s in scans):
         raise UsageError("a submission needs sequence inputs (…/sequences/SS)", hint="pass sequence folders")
-    clouds = _check_clouds(scans, run.strict)
+    clouds = check_clouds(scans, run.strict)
 
     log = stderr()
-    restored = run.restore()
-    labels = restored.labels
+    engine = run.open()
+    labels = engine.restored.labels
     if fmt == "label" and labels.train_to_raw is None:
         raise UsageError(f"data set {labels.name!r} has no raw-id inverse map", hint="use --format npy")
     if render is not None and labels.palette is None:
         raise UsageError(f"data set {labels.name!r} has no colour palette to render with")
-    restored, sensor_info = _apply_sensor(restored, spec, log)
+    sensor_info = _sensor(engine, spec, log)
 
-    tta_cfg = restored.config.eval if run.tta else None
-    tta_stats: dict[str, Any] = {}
-    outputs: list[dict[str, Any]] = []
-    label_files: list[tuple[str, str, Path]] = []
-    total_points = nonfinite_points = nonfinite_scans = 0
-    record_outputs([*targets, *renders, *zip_target])
-    started = time.perf_counter()
-    for i, (scan, target) in enumerate(zip(scans, targets, strict=True)):
-        entry: dict[str, Any] = {"scan": scan.scan_id, "input": str(scan.path), "format": scan.format}
-        if scan.custom:
-            cloud = clouds.pop(i) if i in clouds else _read_cloud(scan, run.strict)
-            points = cloud.points
-            entry.update(intensity_field=cloud.intensity_field, intensity_scale=cloud.intensity_scale)
-        else:
-            points = read_kitti_scan(ScanRef(scan.scan_id, scan.path, None), allow_nonfinite=not run.strict).points
-        pred, skipped = _predict(restored, points, scan.scan_id, str(scan.path), run.amp, tta_cfg, tta_stats)
-        if skipped:
-            entry["nonfinite_points"] = skipped
-            nonfinite_points += skipped
-            nonfinite_scans += 1
-        data = encode_labels(pred, fmt, labels.train_to_raw or (), labels.num_classes, labels.ignore_index)
-        write_atomic(target, data)
-        if fmt == "label" and scan.sequence is not None:
-            label_files.append((scan.sequence, scan.frame, target))
-        if render is not None:
-            keep = pred >= 0
-            render_bev(points[keep], pred[keep], labels.palette or (), renders[i])
-        total_points += int(pred.shape[0])
-        outputs.append({**entry, "output": str(target), "points": int(pred.shape[0])})
-        _progress(log, as_json, i + 1, len(scans), scan.scan_id, int(pred.shape[0]), started)
-    seconds = time.perf_counter() - started
-    zip_path = None
+    result = predict_files(
+        engine,
+        scans,
+        targets,
+        fmt,
+        clouds=clouds,
+        renders=renders,
+        submission_out=submission_out,
+        on_scan=_progress(log, as_json),
+    )
     if submission is not None:
-        zip_path = write_submission(out or Path("predictions"), label_files)
         skipped = sum(1 for s in scans if s.sequence is None)
         if skipped:
             log.print(f"warning: {skipped} loose scan(s) are not part of the submission", highlight=False)
-    if nonfinite_points:
+    if result.nonfinite_points:
         log.print(
-            f"{nonfinite_points} point(s) with NaN or infinite coordinates in {nonfinite_scans} of {len(scans)} "
-            "scan(s) got label 0 (unlabelled); --strict refuses such scans",
+            f"{result.nonfinite_points} point(s) with NaN or infinite coordinates in {result.nonfinite_scans} of "
+            f"{len(scans)} scan(s) got label 0 (unlabelled); --strict refuses such scans",
             highlight=False,
             soft_wrap=True,
         )
+    seconds = result.seconds
     rate = len(scans) / seconds if seconds > 0 else float("inf")
     shown = out if out is not None else ("next to the inputs" if all(s.custom for s in scans) else Path("predictions"))
     log.print(f"{len(scans)} scans in {seconds:.2f}s ({rate:.2f} scans/s) → {shown}", highlight=False)
@@ -288,11 +262,11 @@ def _predict_files(
         emit_json(
             SCHEMA,
             {
-                **_summary(restored, len(scans), total_points, seconds, render, sensor_info),
+                **_summary(engine.restored, len(scans), result.points, seconds, render, sensor_info),
                 "out": None if out is None and all(s.custom for s in scans) else str(out or Path("predictions")),
                 "format": fmt,
-                "submission": None if zip_path is None else str(zip_path),
-                "outputs": outputs,
+                "submission": None if result.submission is None else str(result.submission),
+                "outputs": result.outputs,
             },
         )
 
@@ -300,32 +274,6 @@ def _predict_files(
 def _render_name(scan: ScanInput) -> str:
     """File name of a scan's BEV render."""
     return f"{scan.sequence}_{scan.frame}.png" if scan.sequence is not None else f"{scan.frame}.png"
-
-
-def _read_cloud(scan: ScanInput, strict: bool) -> PointCloud:
-    from lidarseg_cli.io.pointclouds import read_pointcloud
-
-    cloud = read_pointcloud(scan.path, allow_nonfinite=not strict)
-    if len(cloud) == 0:
-        raise DataError(f"point cloud {scan.path} has no points", hint="remove it from the inputs")
-    return cloud
-
-
-def _check_clouds(scans: list[ScanInput], strict: bool) -> dict[int, PointCloud]:
-    """Decode every custom point cloud before anything is written (one-line DataError, exit 4).
-
-    Returns the decoded clouds by input position, as many as fit in :data:`KEEP_POINTS` (the rest are
-    read again when predicted).
-    """
-    kept: dict[int, PointCloud] = {}
-    budget = KEEP_POINTS
-    for i, scan in enumerate(scans):
-        if scan.custom:
-            cloud = _read_cloud(scan, strict)
-            if len(cloud) <= budget:
-                kept[i] = cloud
-                budget -= len(cloud)
-    return kept
 
 
 # --------------------------------------------------------------------------------------------------
@@ -343,64 +291,31 @@ def _nuscenes_submission(
     render: Path | None,
     as_json: bool,
 ) -> None:
-    from lidarseg_cli.config.schema import DatasetConfig
     from lidarseg_cli.datasets import nuscenes
-    from lidarseg_cli.datasets.base import ScanRef
-    from lidarseg_cli.datasets.submissions import NuScenesSubmissionWriter, SubmissionMeta
-    from lidarseg_cli.engine.predictions import refuse_inside, render_bev
+    from lidarseg_cli.engine.inference import (
+        check_nuscenes_checkpoint,
+        list_nuscenes,
+        open_nuscenes_writer,
+        predict_nuscenes,
+    )
+    from lidarseg_cli.engine.predictions import refuse_inside
 
     if root is not None:  # refuse before loading anything
         refuse_inside(out, [root])
         if render is not None:
             refuse_inside(render, [root], what="--render")
     log = stderr()
-    restored = run.restore()
-    labels = restored.labels
-    if labels.name != nuscenes.INFO.name or labels.num_classes != len(nuscenes.CLASS_NAMES):
-        raise UsageError(
-            f"a nuScenes submission needs a checkpoint trained on nuscenes (16 classes); this one was trained on "
-            f"{labels.name!r} ({labels.num_classes} classes)",
-            hint="pass a checkpoint of a nuScenes preset",
-        )
-    config = restored.config
-    cfg = DatasetConfig(
-        name="nuscenes",
-        root=str(root) if root is not None else config.dataset.root,
-        version=version or config.dataset.version,
-    )
-    dataroot = nuscenes.resolve_root(cfg)
-    refuse_inside(out, [dataroot])
-    if render is not None:
-        refuse_inside(render, [dataroot], what="--render")
-    refs = nuscenes.list_scans(cfg, eval_set, labels=False)  # the official scenes of the eval set
-    expected = {nuscenes.sample_data_token(r.scan_id): nuscenes.point_count(r.points) for r in refs}
-    restored, sensor_info = _apply_sensor(restored, spec, log)
-    writer = NuScenesSubmissionWriter(out, eval_set, SubmissionMeta(use_external=use_external), expected=expected)
-    suffix = "_lidarseg.bin"
-    stale = sorted(p.name for p in writer.bins.glob(f"*{suffix}") if p.name[: -len(suffix)] not in expected)
+    engine = run.open()
+    check_nuscenes_checkpoint(engine.restored)
+    cfg, dataroot, refs = list_nuscenes(engine.restored, out, eval_set, root, version, render)
+    sensor_info = _sensor(engine, spec, log)
+    writer, stale = open_nuscenes_writer(out, eval_set, refs, use_external)
     log.print(
         f"nuScenes submission: {len(refs)} key-frame {nuscenes.LIDAR_CHANNEL} scans of {eval_set} "
         f"({cfg.version} at {dataroot}) → {out}",
         highlight=False,
     )
-    tta_cfg = config.eval if run.tta else None
-    tta_stats: dict[str, Any] = {}
-    outputs: list[dict[str, Any]] = []
-    total_points = 0
-    started = time.perf_counter()
-    for i, ref in enumerate(refs):
-        token = nuscenes.sample_data_token(ref.scan_id)
-        points = nuscenes.read_nuscenes_scan(ScanRef(ref.scan_id, ref.points, None)).points
-        pred, _ = _predict(restored, points, ref.scan_id, str(ref.points), run.amp, tta_cfg, tta_stats)
-        target = writer.add(token, pred)
-        if render is not None:
-            render_bev(points, pred, labels.palette or (), render / f"{token}.png")
-        total_points += int(pred.shape[0])
-        outputs.append({"scan": ref.scan_id, "token": token, "input": str(ref.points), "output": str(target),
-                        "points": int(pred.shape[0])})  # fmt: skip
-        _progress(log, as_json, i + 1, len(refs), ref.scan_id, int(pred.shape[0]), started)
-    writer.finish()
-    seconds = time.perf_counter() - started
+    outputs, total_points, seconds = predict_nuscenes(engine, refs, writer, render, _progress(log, as_json))
     if stale:
         log.print(
             f"warning: {writer.bins} also holds {len(stale)} file(s) of scans outside {eval_set} (e.g. {stale[0]}); "
@@ -412,7 +327,7 @@ def _nuscenes_submission(
         emit_json(
             SCHEMA,
             {
-                **_summary(restored, len(refs), total_points, seconds, render, sensor_info),
+                **_summary(engine.restored, len(refs), total_points, seconds, render, sensor_info),
                 "out": str(out),
                 "format": "nuscenes",
                 "submission": str(out),
@@ -429,90 +344,27 @@ def _nuscenes_submission(
 
 
 # --------------------------------------------------------------------------------------------------
-# shared steps
+# printing
 
 
-def _apply_sensor(restored: Restored, spec: SensorSpec | None, log: Console) -> tuple[Restored, dict[str, Any] | None]:
-    """Rebuild a range-view model for ``--sensor``'s beams and vertical FoV (same weights); others: a note."""
-    if spec is None:
-        return restored, None
-    from lidarseg_cli.engine.build import build_model
-    from lidarseg_cli.errors import ConfigError
-    from lidarseg_cli.io.sensors import SensorConfig
-    from lidarseg_cli.models import get_family
-    from lidarseg_cli.models.api import capabilities_of
-
-    config = restored.config
-    family = config.model.family
-    representation = get_family(family).representation
-    if representation != "range":
-        log.print(
-            f"note: --sensor {spec.text} is ignored: {family} is a {representation} model; only range-view "
-            "models (cenet, frnet) project by beams and vertical field of view",
-            highlight=False,
-        )
-        return restored, {"applied": False, "reason": f"{family} is a {representation} model"}
-    model = restored.model
-    declared = capabilities_of(model).range_geometry
-    if declared is None:
-        raise UsageError(f"model family {family!r} does not declare its range-image geometry; --sensor cannot apply")
-    trained = SensorConfig(beams=declared.beams, fov_up=declared.fov_up, fov_down=declared.fov_down)
-    geometry = spec.resolve(trained)
-    multiple = declared.beam_multiple
-    if geometry.beams % multiple:
-        raise ConfigError(
-            f"--sensor {spec.text!r}: {family} needs a multiple of {multiple} beams (range-image rows), "
-            f"got {geometry.beams}",
-            hint=f"round the beam count up to a multiple of {multiple} and widen the field of view to match",
-        )
-    options = {**config.model.options, **declared.options(geometry.beams, geometry.fov_up, geometry.fov_down)}
-    new_config = config.model_copy(update={"model": config.model.model_copy(update={"options": options})})
-    rebuilt = build_model(new_config, restored.labels.num_classes, None)
-    rebuilt.load_state_dict(model.state_dict())
-    rebuilt.to(restored.device).eval()
-    log.print(
-        f"sensor: {geometry.beams} beams, fov ({geometry.fov_up:g}°, {geometry.fov_down:g}°) "
-        f"(trained: {trained.beams}, ({trained.fov_up:g}°, {trained.fov_down:g}°))",
-        highlight=False,
-    )
-    info = {"applied": True, **geometry.model_dump(), "trained": trained.model_dump(), "preset": spec.name}
-    return dataclasses.replace(restored, config=new_config, model=rebuilt), info
+def _sensor(engine: Inference, spec: SensorSpec | None, log: Console) -> dict[str, Any] | None:
+    """Apply ``--sensor`` to the engine's model, print what it did; the JSON summary's ``sensor``."""
+    result = engine.with_sensor(spec)
+    if result.message is not None:
+        log.print(result.message, highlight=False)
+    return result.info
 
 
-def _predict(
-    restored: Restored,
-    points: np.ndarray,
-    scan_id: str,
-    path: str,
-    amp: bool,
-    tta_cfg: Any,
-    tta_stats: dict[str, Any],
-) -> tuple[np.ndarray, int]:
-    """Predictions of every point, and how many had non-finite coordinates: those the model never sees,
-    and they get -1 (written as 0, unlabelled; 255 in npy)."""
-    import numpy as np
+def _progress(log: Console, as_json: bool) -> Callable[[int, int, str, int], None]:
+    """A progress line per scan on stderr (only the last with --json), with the rate since the first call."""
+    started = time.perf_counter()
 
-    from lidarseg_cli.data.batch import collate
-    from lidarseg_cli.engine.evaluation import predict
-    from lidarseg_cli.engine.predictions import finite_rows
+    def show(i: int, n: int, scan_id: str, points: int) -> None:
+        if not as_json or i == n:
+            elapsed = max(time.perf_counter() - started, 1e-9)
+            log.print(f"[{i}/{n}] {scan_id}: {points} points ({i / elapsed:.2f} scans/s)", highlight=False)
 
-    finite = finite_rows(points)
-    clean = points
-    if finite is not None:
-        clean = np.ascontiguousarray(points[finite])
-        clean[:, 3] = np.where(np.isfinite(clean[:, 3]), clean[:, 3], 0.0)
-    pred = np.full(points.shape[0], -1, dtype=np.int64)
-    if clean.shape[0]:
-        batch = collate([{"points": clean, "labels": None, "scan_id": scan_id, "path": path}])
-        out = predict(restored.model, batch, restored.device, amp, tta_cfg, tta_stats, limits=restored.config.eval)
-        pred[slice(None) if finite is None else finite] = out.numpy()
-    return pred, 0 if finite is None else int((~finite).sum())
-
-
-def _progress(log: Console, as_json: bool, i: int, n: int, scan_id: str, points: int, started: float) -> None:
-    if not as_json or i == n:
-        elapsed = max(time.perf_counter() - started, 1e-9)
-        log.print(f"[{i}/{n}] {scan_id}: {points} points ({i / elapsed:.2f} scans/s)", highlight=False)
+    return show
 
 
 def _summary(

@@ -208,10 +208,15 @@ def encode_labels(pred: np.ndarray, fmt: str, train_to_raw: tuple[int, ...], num
     """File bytes of one prediction: ``label`` = uint32 raw ids; ``npy`` = uint8 train ids (``ignore`` outside)."""
     if fmt == "label":
         return to_raw_labels(pred, train_to_raw).tobytes()
-    ids = np.where((pred >= 0) & (pred < num_classes), pred, ignore).astype(np.uint8)
     buf = io.BytesIO()
-    np.save(buf, ids)
+    np.save(buf, to_train_ids(pred, num_classes, ignore))
     return buf.getvalue()
+
+
+def to_train_ids(pred: np.ndarray, num_classes: int, ignore: int) -> np.ndarray:
+    """Predictions → uint8 train ids, ``ignore`` for points outside ``0..num_classes-1`` (non-finite: -1)."""
+    pred = np.asarray(pred, dtype=np.int64)
+    return np.where((pred >= 0) & (pred < num_classes), pred, ignore).astype(np.uint8)
 
 
 def to_raw_labels(pred: np.ndarray, train_to_raw: tuple[int, ...]) -> np.ndarray:

@@ -1,0 +1,391 @@
+"""The inference engine: a restored checkpoint that labels every point of a scan, for ``infer`` and the Python API.
+
+One code path serves ``lidarseg infer`` on files, the nuScenes submission and :func:`lidarseg_cli.load`:
+reading an input (SemanticKITTI ``.bin`` or any point-cloud format), the non-finite-point rule, the
+``--sensor`` rebuild of range-view models, and the prediction itself (:func:`~lidarseg_cli.engine.evaluation.predict`,
+with TTA, point chunks and tiling, which ``eval`` and validation use through ``confusion_over``).
+The command modules only parse options and print; progress is reported through callbacks.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from lidarseg_cli.errors import DataError, UsageError
+
+if TYPE_CHECKING:
+    from lidarseg_cli.config.schema import DatasetConfig, EvalConfig
+    from lidarseg_cli.datasets.base import ScanRef
+    from lidarseg_cli.datasets.submissions import NuScenesSubmissionWriter
+    from lidarseg_cli.engine.predictions import ScanInput
+    from lidarseg_cli.engine.restore import Restored
+    from lidarseg_cli.io.pointclouds import PointCloud
+    from lidarseg_cli.io.sensors import SensorSpec
+
+KEEP_POINTS = 20_000_000
+"""Custom point clouds decoded by the up-front check are kept for prediction up to this many points in all."""
+
+Progress = Callable[[int, int, str, int], None]
+"""``(done, total, scan_id, points)`` after each predicted scan."""
+
+
+# --------------------------------------------------------------------------------------------------
+# the engine
+
+
+@dataclasses.dataclass
+class Inference:
+    """A restored model and how to run it: autocast, TTA (the preset's eval section or ``None``), strictness.
+
+    ``strict`` refuses points with NaN or infinite coordinates (exit 4) instead of labelling them
+    unlabelled; ``tta_stats`` collects what the TTA views report (e.g. ``num_views``).
+    """
+
+    restored: Restored
+    amp: bool = False
+    tta: EvalConfig | None = None
+    strict: bool = False
+    tta_stats: dict[str, Any] = dataclasses.field(default_factory=dict)
+
+    @classmethod
+    def open(
+        cls,
+        checkpoint: Path,
+        *,
+        overrides: list[str] | None = None,
+        backend: str | None = None,
+        device: str = "auto",
+        amp: bool = False,
+        tta: bool = False,
+        strict: bool = False,
+    ) -> Inference:
+        """Restore ``checkpoint`` (with ``--set``-style ``overrides``) for inference on ``device``."""
+        from lidarseg_cli.engine.restore import restore
+
+        restored = restore(checkpoint, overrides=list(overrides or []), backend=backend, device=device, amp=amp)
+        return cls(restored, amp=amp, tta=restored.config.eval if tta else None, strict=strict)
+
+    def predict(self, points: np.ndarray, scan_id: str = "points", path: str = "") -> tuple[np.ndarray, int]:
+        """Train ids ``[N]`` (int64) of every point, and how many had non-finite coordinates.
+
+        Those points are never shown to the model and get -1 (written as 0, unlabelled; 255 as train
+        ids); with ``strict`` they are a DataError. Ids ``>= C`` (an ignore logit) are left as they are.
+        """
+        from lidarseg_cli.data.batch import collate
+        from lidarseg_cli.engine.evaluation import predict
+        from lidarseg_cli.engine.predictions import finite_rows
+
+        points = check_points(points)
+        finite = finite_rows(points)
+        clean = points
+        if finite is not None:
+            if self.strict:
+                raise DataError(
+                    f"{scan_id} has {int((~finite).sum())} point(s) with NaN or infinite coordinates",
+                    hint="drop strict to label them 0 (unlabelled)",
+                )
+            clean = np.ascontiguousarray(points[finite])
+            clean[:, 3] = np.where(np.isfinite(clean[:, 3]), clean[:, 3], 0.0)
+        pred = np.full(points.shape[0], -1, dtype=np.int64)
+        if clean.shape[0]:
+            restored = self.restored
+            batch = collate([{"points": clean, "labels": None, "scan_id": scan_id, "path": path}])
+            out = predict(
+                restored.model, batch, restored.device, self.amp, self.tta, self.tta_stats, limits=restored.config.eval
+            )
+            pred[slice(None) if finite is None else finite] = out.numpy()
+        return pred, 0 if finite is None else int((~finite).sum())
+
+    def with_sensor(self, spec: SensorSpec | None) -> SensorResult:
+        """This engine with its range-view model rebuilt for ``spec`` (see :func:`apply_sensor`)."""
+        result = apply_sensor(self.restored, spec)
+        self.restored = result.restored
+        return result
+
+
+def check_points(points: Any) -> np.ndarray:
+    """``points`` as a float32 ``(N, 4)`` array (x, y, z, intensity in [0, 1]); UsageError otherwise."""
+    array = np.asarray(points)
+    if array.ndim != 2 or array.shape[1] != 4:
+        raise UsageError(
+            f"points must be an (N, 4) array of x, y, z, intensity; got shape {array.shape}",
+            hint="stack the columns, e.g. np.column_stack([x, y, z, intensity])",
+        )
+    if not np.issubdtype(array.dtype, np.number) or np.iscomplexobj(array):
+        raise UsageError(f"points must be real numbers; got dtype {array.dtype}")
+    return np.ascontiguousarray(array, dtype=np.float32)
+
+
+# --------------------------------------------------------------------------------------------------
+# inputs
+
+
+@dataclasses.dataclass(frozen=True)
+class ScanPoints:
+    """The points of one input, and for point clouds where their intensity came from and its scale."""
+
+    points: np.ndarray
+    intensity_field: str | None = None
+    intensity_scale: float | None = None
+    custom: bool = False
+
+
+def read_cloud(scan: ScanInput, strict: bool) -> PointCloud:
+    """Decode a custom point cloud (one-line DataError, exit 4, for a malformed or empty file)."""
+    from lidarseg_cli.io.pointclouds import read_pointcloud
+
+    cloud = read_pointcloud(scan.path, allow_nonfinite=not strict)
+    if len(cloud) == 0:
+        raise DataError(f"point cloud {scan.path} has no points", hint="remove it from the inputs")
+    return cloud
+
+
+def check_clouds(scans: list[ScanInput], strict: bool) -> dict[int, PointCloud]:
+    """Decode every custom point cloud before anything is written (one-line DataError, exit 4).
+
+    Returns the decoded clouds by input position, as many as fit in :data:`KEEP_POINTS` (the rest are
+    read again when predicted).
+    """
+    kept: dict[int, PointCloud] = {}
+    budget = KEEP_POINTS
+    for i, scan in enumerate(scans):
+        if scan.custom:
+            cloud = read_cloud(scan, strict)
+            if len(cloud) <= budget:
+                kept[i] = cloud
+                budget -= len(cloud)
+    return kept
+
+
+def read_scan(scan: ScanInput, strict: bool, cloud: PointCloud | None = None) -> ScanPoints:
+    """The points of ``scan``: a SemanticKITTI ``.bin``, or a point cloud (``cloud`` if already decoded)."""
+    from lidarseg_cli.datasets.base import ScanRef, read_kitti_scan
+
+    if scan.custom:
+        cloud = cloud if cloud is not None else read_cloud(scan, strict)
+        return ScanPoints(cloud.points, cloud.intensity_field, cloud.intensity_scale, custom=True)
+    return ScanPoints(read_kitti_scan(ScanRef(scan.scan_id, scan.path, None), allow_nonfinite=not strict).points)
+
+
+# --------------------------------------------------------------------------------------------------
+# --sensor
+
+
+@dataclasses.dataclass(frozen=True)
+class SensorResult:
+    """The model after ``--sensor``: ``info`` for the JSON summary, ``message`` for stderr (None: nothing)."""
+
+    restored: Restored
+    info: dict[str, Any] | None
+    message: str | None
+
+
+def apply_sensor(restored: Restored, spec: SensorSpec | None) -> SensorResult:
+    """Rebuild a range-view model for ``spec``'s beams and vertical FoV (same weights); others: a note.
+
+    The geometry comes from the segmentor's declared ``range_geometry`` capability, never from probing.
+    """
+    if spec is None:
+        return SensorResult(restored, None, None)
+    from lidarseg_cli.engine.build import build_model
+    from lidarseg_cli.errors import ConfigError
+    from lidarseg_cli.io.sensors import SensorConfig
+    from lidarseg_cli.models import get_family
+    from lidarseg_cli.models.api import capabilities_of
+
+    config = restored.config
+    family = config.model.family
+    representation = get_family(family).representation
+    if representation != "range":
+        note = (
+            f"note: --sensor {spec.text} is ignored: {family} is a {representation} model; only range-view "
+            "models (cenet, frnet) project by beams and vertical field of view"
+        )
+        return SensorResult(restored, {"applied": False, "reason": f"{family} is a {representation} model"}, note)
+    model = restored.model
+    declared = capabilities_of(model).range_geometry
+    if declared is None:
+        raise UsageError(f"model family {family!r} does not declare its range-image geometry; --sensor cannot apply")
+    trained = SensorConfig(beams=declared.beams, fov_up=declared.fov_up, fov_down=declared.fov_down)
+    geometry = spec.resolve(trained)
+    multiple = declared.beam_multiple
+    if geometry.beams % multiple:
+        raise ConfigError(
+            f"--sensor {spec.text!r}: {family} needs a multiple of {multiple} beams (range-image rows), "
+            f"got {geometry.beams}",
+            hint=f"round the beam count up to a multiple of {multiple} and widen the field of view to match",
+        )
+    options = {**config.model.options, **declared.options(geometry.beams, geometry.fov_up, geometry.fov_down)}
+    new_config = config.model_copy(update={"model": config.model.model_copy(update={"options": options})})
+    rebuilt = build_model(new_config, restored.labels.num_classes, None)
+    rebuilt.load_state_dict(model.state_dict())
+    rebuilt.to(restored.device).eval()
+    message = (
+        f"sensor: {geometry.beams} beams, fov ({geometry.fov_up:g}°, {geometry.fov_down:g}°) "
+        f"(trained: {trained.beams}, ({trained.fov_up:g}°, {trained.fov_down:g}°))"
+    )
+    info = {"applied": True, **geometry.model_dump(), "trained": trained.model_dump(), "preset": spec.name}
+    return SensorResult(dataclasses.replace(restored, config=new_config, model=rebuilt), info, message)
+
+
+# --------------------------------------------------------------------------------------------------
+# files and sequences
+
+
+@dataclasses.dataclass
+class FilesResult:
+    """What a run over files wrote: one entry per scan, the totals and the submission zip."""
+
+    outputs: list[dict[str, Any]]
+    points: int
+    nonfinite_points: int
+    nonfinite_scans: int
+    seconds: float
+    submission: Path | None
+
+
+def predict_files(
+    engine: Inference,
+    scans: list[ScanInput],
+    targets: list[Path],
+    fmt: str,
+    *,
+    clouds: dict[int, PointCloud],
+    renders: list[Path],
+    submission_out: Path | None,
+    on_scan: Progress | None = None,
+) -> FilesResult:
+    """Predict ``scans`` into ``targets`` (``label`` raw ids or ``npy`` train ids), renders and the zip.
+
+    The targets, renders and zip must already be checked (:mod:`lidarseg_cli.engine.predictions`);
+    they are recorded in their folders' manifests before anything is written.
+    """
+    from lidarseg_cli.engine.predictions import (
+        encode_labels,
+        record_outputs,
+        render_bev,
+        write_atomic,
+        write_submission,
+    )
+
+    labels = engine.restored.labels
+    zip_target = [] if submission_out is None else [submission_out / "submission.zip"]
+    outputs: list[dict[str, Any]] = []
+    label_files: list[tuple[str, str, Path]] = []
+    total_points = nonfinite_points = nonfinite_scans = 0
+    record_outputs([*targets, *renders, *zip_target])
+    started = time.perf_counter()
+    for i, (scan, target) in enumerate(zip(scans, targets, strict=True)):
+        entry: dict[str, Any] = {"scan": scan.scan_id, "input": str(scan.path), "format": scan.format}
+        read = read_scan(scan, engine.strict, clouds.pop(i, None))
+        if read.custom:
+            entry.update(intensity_field=read.intensity_field, intensity_scale=read.intensity_scale)
+        pred, skipped = engine.predict(read.points, scan.scan_id, str(scan.path))
+        if skipped:
+            entry["nonfinite_points"] = skipped
+            nonfinite_points += skipped
+            nonfinite_scans += 1
+        data = encode_labels(pred, fmt, labels.train_to_raw or (), labels.num_classes, labels.ignore_index)
+        write_atomic(target, data)
+        if fmt == "label" and scan.sequence is not None:
+            label_files.append((scan.sequence, scan.frame, target))
+        if renders:
+            keep = pred >= 0
+            render_bev(read.points[keep], pred[keep], labels.palette or (), renders[i])
+        total_points += int(pred.shape[0])
+        outputs.append({**entry, "output": str(target), "points": int(pred.shape[0])})
+        if on_scan is not None:
+            on_scan(i + 1, len(scans), scan.scan_id, int(pred.shape[0]))
+    seconds = time.perf_counter() - started
+    zip_path = None if submission_out is None else write_submission(submission_out, label_files)
+    return FilesResult(outputs, total_points, nonfinite_points, nonfinite_scans, seconds, zip_path)
+
+
+# --------------------------------------------------------------------------------------------------
+# nuScenes submissions
+
+
+def check_nuscenes_checkpoint(restored: Restored) -> None:
+    """UsageError unless the checkpoint was trained on nuScenes' 16 classes."""
+    from lidarseg_cli.datasets import nuscenes
+
+    labels = restored.labels
+    if labels.name != nuscenes.INFO.name or labels.num_classes != len(nuscenes.CLASS_NAMES):
+        raise UsageError(
+            f"a nuScenes submission needs a checkpoint trained on nuscenes (16 classes); this one was trained on "
+            f"{labels.name!r} ({labels.num_classes} classes)",
+            hint="pass a checkpoint of a nuScenes preset",
+        )
+
+
+def list_nuscenes(
+    restored: Restored, out: Path, eval_set: str, root: Path | None, version: str | None, render: Path | None
+) -> tuple[DatasetConfig, Path, list[ScanRef]]:
+    """The data set, dataroot and official key-frame scans of ``eval_set``; refuses outputs inside the data."""
+    from lidarseg_cli.config.schema import DatasetConfig
+    from lidarseg_cli.datasets import nuscenes
+    from lidarseg_cli.engine.predictions import refuse_inside
+
+    config = restored.config
+    cfg = DatasetConfig(
+        name="nuscenes",
+        root=str(root) if root is not None else config.dataset.root,
+        version=version or config.dataset.version,
+    )
+    dataroot = nuscenes.resolve_root(cfg)
+    refuse_inside(out, [dataroot])
+    if render is not None:
+        refuse_inside(render, [dataroot], what="--render")
+    return cfg, dataroot, nuscenes.list_scans(cfg, eval_set, labels=False)
+
+
+def open_nuscenes_writer(
+    out: Path, eval_set: str, refs: list[ScanRef], use_external: bool
+) -> tuple[NuScenesSubmissionWriter, list[str]]:
+    """The submission writer of ``refs`` (it checks every scan's point count) and the stale files it found."""
+    from lidarseg_cli.datasets import nuscenes
+    from lidarseg_cli.datasets.submissions import NuScenesSubmissionWriter, SubmissionMeta
+
+    expected = {nuscenes.sample_data_token(r.scan_id): nuscenes.point_count(r.points) for r in refs}
+    writer = NuScenesSubmissionWriter(out, eval_set, SubmissionMeta(use_external=use_external), expected=expected)
+    suffix = "_lidarseg.bin"
+    stale = sorted(p.name for p in writer.bins.glob(f"*{suffix}") if p.name[: -len(suffix)] not in expected)
+    return writer, stale
+
+
+def predict_nuscenes(
+    engine: Inference,
+    refs: list[ScanRef],
+    writer: NuScenesSubmissionWriter,
+    render: Path | None,
+    on_scan: Progress | None = None,
+) -> tuple[list[dict[str, Any]], int, float]:
+    """Predict every scan of ``refs`` into ``writer`` (then finished); the outputs, points and seconds."""
+    from lidarseg_cli.datasets import nuscenes
+    from lidarseg_cli.datasets.base import ScanRef
+    from lidarseg_cli.engine.predictions import render_bev
+
+    palette = engine.restored.labels.palette or ()
+    outputs: list[dict[str, Any]] = []
+    total_points = 0
+    started = time.perf_counter()
+    for i, ref in enumerate(refs):
+        token = nuscenes.sample_data_token(ref.scan_id)
+        points = nuscenes.read_nuscenes_scan(ScanRef(ref.scan_id, ref.points, None)).points
+        pred, _ = engine.predict(points, ref.scan_id, str(ref.points))
+        target = writer.add(token, pred)
+        if render is not None:
+            render_bev(points, pred, palette, render / f"{token}.png")
+        total_points += int(pred.shape[0])
+        outputs.append({"scan": ref.scan_id, "token": token, "input": str(ref.points), "output": str(target),
+                        "points": int(pred.shape[0])})  # fmt: skip
+        if on_scan is not None:
+            on_scan(i + 1, len(refs), ref.scan_id, int(pred.shape[0]))
+    writer.finish()
+    return outputs, total_points, time.perf_counter() - started
