@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-import time
 from typing import Annotated
 
 import typer
@@ -38,42 +37,24 @@ def evaluate(
 
     miou_present is always the mean over the classes that occur in truth or prediction.
     """
-    from lidarseg_cli.engine.build import build_split, ensure_data
-    from lidarseg_cli.engine.evaluation import confusion_over, tta_time_multiple
-    from lidarseg_cli.engine.loader import eval_loader
-    from lidarseg_cli.engine.restore import restore
+    from lidarseg_cli.engine.inference import Inference, open_split, score_split
     from lidarseg_cli.metrics.confusion import compute_metrics
 
-    restored = restore(checkpoint, overrides=list(overrides or []), backend=backend, device=device, amp=amp)
+    engine = Inference.open(
+        checkpoint, overrides=list(overrides or []), backend=backend, device=device, amp=amp, tta=tta
+    )
+    restored = engine.restored
     config, labels = restored.config, restored.labels
     split_name = split or config.eval.split
-    ensure_data(config.dataset)
-    dataset = build_split(config.dataset, split_name)
+    dataset = open_split(restored, split_name)
     log = stderr()
     log.print(
         f"evaluating {restored.path} (step {restored.step}) on {config.dataset.name}/{split_name}: "
         f"{len(dataset)} scans, device {restored.device}, backend {restored.backend_name}",  # type: ignore[arg-type]
         highlight=False,
     )
-    tta_cfg = config.eval if tta else None
-    tta_stats: dict[str, object] = {}
-    multiple = None
-    if tta_cfg is not None:
-        first = next(iter(eval_loader(dataset, batch_size=config.eval.batch_size)))
-        multiple = tta_time_multiple(restored.model, first, restored.device, amp, tta_cfg)
-    started = time.perf_counter()
-    confusion = confusion_over(
-        restored.model,
-        eval_loader(dataset, batch_size=config.eval.batch_size),
-        num_classes=labels.num_classes,
-        ignore_index=labels.ignore_index,
-        device=restored.device,
-        amp=amp,
-        tta=tta_cfg,
-        stats=tta_stats,
-        limits=config.eval,
-    )
-    seconds = time.perf_counter() - started
+    score = score_split(engine, dataset)
+    confusion, seconds = score.confusion, score.seconds
     metrics = compute_metrics(confusion, labels.convention, labels.class_names)
     if as_json:
         emit_json(
@@ -96,8 +77,8 @@ def evaluate(
                     "root": config.dataset.root,
                     "split": split_name,
                     "tta": tta,
-                    "tta_views": tta_stats.get("num_views", 1),
-                    "tta_time_multiple": multiple,
+                    "tta_views": score.tta_views,
+                    "tta_time_multiple": score.tta_time_multiple,
                     "checkpoint": str(restored.path),
                     "checkpoint_sha256": restored.sha256,
                     "step": restored.step,

@@ -4,7 +4,8 @@ One code path serves ``lidarseg infer`` on files, the nuScenes submission and :f
 reading an input (SemanticKITTI ``.bin`` or any point-cloud format), the non-finite-point rule, the
 ``--sensor`` rebuild of range-view models, and the prediction itself (:func:`~lidarseg_cli.engine.evaluation.predict`,
 with TTA, point chunks and tiling, which ``eval`` and validation use through ``confusion_over``).
-The command modules only parse options and print; progress is reported through callbacks.
+``eval`` scores a split through :func:`score_split`. The command modules only parse options and print;
+progress is reported through callbacks.
 """
 
 from __future__ import annotations
@@ -20,6 +21,8 @@ import numpy as np
 from lidarseg_cli.errors import DataError, UsageError
 
 if TYPE_CHECKING:
+    from torch.utils.data import Dataset
+
     from lidarseg_cli.config.schema import DatasetConfig, EvalConfig
     from lidarseg_cli.datasets.base import ScanRef
     from lidarseg_cli.datasets.submissions import NuScenesSubmissionWriter
@@ -27,6 +30,7 @@ if TYPE_CHECKING:
     from lidarseg_cli.engine.restore import Restored
     from lidarseg_cli.io.pointclouds import PointCloud
     from lidarseg_cli.io.sensors import SensorSpec
+    from lidarseg_cli.metrics.confusion import ConfusionMatrix
 
 KEEP_POINTS = 20_000_000
 """Custom point clouds decoded by the up-front check are kept for prediction up to this many points in all."""
@@ -107,6 +111,52 @@ class Inference:
         result = apply_sensor(self.restored, spec)
         self.restored = result.restored
         return result
+
+
+@dataclasses.dataclass
+class SplitScore:
+    """``eval`` of one split: the confusion matrix over all its points, the time, and what TTA cost."""
+
+    confusion: ConfusionMatrix
+    seconds: float
+    tta_views: int
+    tta_time_multiple: float | None
+    """How many times longer a TTA prediction takes than a plain one (first batch); None without TTA."""
+
+
+def open_split(restored: Restored, split: str) -> Dataset[Any]:
+    """The scans of ``split`` of the checkpoint's data set (the synthetic one is generated on first use)."""
+    from lidarseg_cli.engine.build import build_split, ensure_data
+
+    ensure_data(restored.config.dataset)
+    return build_split(restored.config.dataset, split)
+
+
+def score_split(engine: Inference, dataset: Dataset[Any]) -> SplitScore:
+    """Score ``dataset`` as ``lidarseg eval`` does: the same predictions (TTA, chunks, tiles) as ``infer``."""
+    from lidarseg_cli.engine.evaluation import confusion_over, tta_time_multiple
+    from lidarseg_cli.engine.loader import eval_loader
+
+    restored = engine.restored
+    config, labels = restored.config, restored.labels
+    multiple = None
+    if engine.tta is not None:
+        first = next(iter(eval_loader(dataset, batch_size=config.eval.batch_size)))
+        multiple = tta_time_multiple(restored.model, first, restored.device, engine.amp, engine.tta)
+    started = time.perf_counter()
+    confusion = confusion_over(
+        restored.model,
+        eval_loader(dataset, batch_size=config.eval.batch_size),
+        num_classes=labels.num_classes,
+        ignore_index=labels.ignore_index,
+        device=restored.device,
+        amp=engine.amp,
+        tta=engine.tta,
+        stats=engine.tta_stats,
+        limits=config.eval,
+    )
+    seconds = time.perf_counter() - started
+    return SplitScore(confusion, seconds, int(engine.tta_stats.get("num_views", 1)), multiple)
 
 
 def check_points(points: Any) -> np.ndarray:
