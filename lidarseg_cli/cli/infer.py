@@ -19,7 +19,6 @@ if TYPE_CHECKING:
     from rich.console import Console
 
     from lidarseg_cli.engine.inference import Inference
-    from lidarseg_cli.engine.predictions import ScanInput
     from lidarseg_cli.engine.restore import Restored
     from lidarseg_cli.io.sensors import SensorSpec
 
@@ -210,39 +209,15 @@ def _predict_files(
     render: Path | None,
     as_json: bool,
 ) -> None:
-    from lidarseg_cli.engine.inference import check_clouds, predict_files
-    from lidarseg_cli.engine.predictions import check_targets, expand_inputs, prediction_path, refuse_overwrites
+    from lidarseg_cli.engine.inference import check_outputs, plan_files, predict_files
 
-    scans = expand_inputs(inputs)
-    targets = [prediction_path(out, s, fmt) for s in scans]
-    check_targets(scans, targets)
-    renders = [] if render is None else [render / _render_name(s) for s in scans]
-    submission_out = None if submission is None else (out or Path("predictions"))
-    zip_target = [] if submission_out is None else [submission_out / "submission.zip"]
-    refuse_overwrites([*targets, *renders, *zip_target])
-    if submission is not None and not any(s.sequence is not None for s in scans):
-        raise UsageError("a submission needs sequence inputs (…/sequences/SS)", hint="pass sequence folders")
-    clouds = check_clouds(scans, run.strict)
-
+    plan = plan_files(inputs, out, fmt, submission, render, run.strict)
+    scans = plan.scans
     log = stderr()
     engine = run.open()
-    labels = engine.restored.labels
-    if fmt == "label" and labels.train_to_raw is None:
-        raise UsageError(f"data set {labels.name!r} has no raw-id inverse map", hint="use --format npy")
-    if render is not None and labels.palette is None:
-        raise UsageError(f"data set {labels.name!r} has no colour palette to render with")
+    check_outputs(engine.restored.labels, fmt, render is not None)
     sensor_info = _sensor(engine, spec, log)
-
-    result = predict_files(
-        engine,
-        scans,
-        targets,
-        fmt,
-        clouds=clouds,
-        renders=renders,
-        submission_out=submission_out,
-        on_scan=_progress(log, as_json),
-    )
+    result = predict_files(engine, plan, fmt, _progress(log, as_json))
     if submission is not None:
         skipped = sum(1 for s in scans if s.sequence is None)
         if skipped:
@@ -269,11 +244,6 @@ def _predict_files(
                 "outputs": result.outputs,
             },
         )
-
-
-def _render_name(scan: ScanInput) -> str:
-    """File name of a scan's BEV render."""
-    return f"{scan.sequence}_{scan.frame}.png" if scan.sequence is not None else f"{scan.frame}.png"
 
 
 # --------------------------------------------------------------------------------------------------

@@ -26,6 +26,7 @@ if TYPE_CHECKING:
     from lidarseg_cli.config.schema import DatasetConfig, EvalConfig
     from lidarseg_cli.datasets.base import ScanRef
     from lidarseg_cli.datasets.submissions import NuScenesSubmissionWriter
+    from lidarseg_cli.engine.build import LabelSpace
     from lidarseg_cli.engine.predictions import ScanInput
     from lidarseg_cli.engine.restore import Restored
     from lidarseg_cli.io.pointclouds import PointCloud
@@ -300,21 +301,56 @@ class FilesResult:
     submission: Path | None
 
 
-def predict_files(
-    engine: Inference,
-    scans: list[ScanInput],
-    targets: list[Path],
-    fmt: str,
-    *,
-    clouds: dict[int, PointCloud],
-    renders: list[Path],
-    submission_out: Path | None,
-    on_scan: Progress | None = None,
-) -> FilesResult:
-    """Predict ``scans`` into ``targets`` (``label`` raw ids or ``npy`` train ids), renders and the zip.
+@dataclasses.dataclass
+class FilesPlan:
+    """Where each scan's prediction, render and the submission zip go, all checked before anything is read."""
 
-    The targets, renders and zip must already be checked (:mod:`lidarseg_cli.engine.predictions`);
-    they are recorded in their folders' manifests before anything is written.
+    scans: list[ScanInput]
+    targets: list[Path]
+    renders: list[Path]
+    submission_out: Path | None
+    clouds: dict[int, PointCloud]
+
+
+def plan_files(
+    inputs: list[Path], out: Path | None, fmt: str, submission: str | None, render: Path | None, strict: bool
+) -> FilesPlan:
+    """Expand ``inputs`` and check every output and point cloud up front (one-line errors, nothing written).
+
+    An output never replaces an input or a file that is not an earlier prediction; malformed point
+    clouds stop the run before the first prediction (they are decoded here, see :func:`check_clouds`).
+    """
+    from lidarseg_cli.engine.predictions import check_targets, expand_inputs, prediction_path, refuse_overwrites
+
+    scans = expand_inputs(inputs)
+    targets = [prediction_path(out, s, fmt) for s in scans]
+    check_targets(scans, targets)
+    renders = [] if render is None else [render / render_name(s) for s in scans]
+    submission_out = None if submission is None else (out or Path("predictions"))
+    zip_target = [] if submission_out is None else [submission_out / "submission.zip"]
+    refuse_overwrites([*targets, *renders, *zip_target])
+    if submission is not None and not any(s.sequence is not None for s in scans):
+        raise UsageError("a submission needs sequence inputs (…/sequences/SS)", hint="pass sequence folders")
+    return FilesPlan(scans, targets, renders, submission_out, check_clouds(scans, strict))
+
+
+def check_outputs(labels: LabelSpace, fmt: str, render: bool) -> None:
+    """UsageError when the checkpoint's label space cannot give ``fmt`` (raw ids) or a render (a palette)."""
+    if fmt == "label" and labels.train_to_raw is None:
+        raise UsageError(f"data set {labels.name!r} has no raw-id inverse map", hint="use --format npy")
+    if render and labels.palette is None:
+        raise UsageError(f"data set {labels.name!r} has no colour palette to render with")
+
+
+def render_name(scan: ScanInput) -> str:
+    """File name of a scan's BEV render."""
+    return f"{scan.sequence}_{scan.frame}.png" if scan.sequence is not None else f"{scan.frame}.png"
+
+
+def predict_files(engine: Inference, plan: FilesPlan, fmt: str, on_scan: Progress | None = None) -> FilesResult:
+    """Predict the scans of ``plan`` into its targets (``label`` raw ids or ``npy`` train ids), renders and zip.
+
+    Every output is recorded in its folder's manifest before anything is written.
     """
     from lidarseg_cli.engine.predictions import (
         encode_labels,
@@ -325,6 +361,8 @@ def predict_files(
     )
 
     labels = engine.restored.labels
+    scans, targets, renders, submission_out = plan.scans, plan.targets, plan.renders, plan.submission_out
+    clouds = plan.clouds  # each decoded cloud is popped, so released, once predicted
     zip_target = [] if submission_out is None else [submission_out / "submission.zip"]
     outputs: list[dict[str, Any]] = []
     label_files: list[tuple[str, str, Path]] = []
