@@ -130,14 +130,14 @@ def _sync(device: torch.device) -> Callable[[], None]:
     return (lambda: torch.cuda.synchronize(device)) if device.type == "cuda" else (lambda: None)
 
 
-def load_scan(scan: Path | None, device: torch.device, seed: int = 0) -> tuple[Any, str]:
+def load_scan(scan: Path | None, device: torch.device, seed: int = 0, num_classes: int = 19) -> tuple[Any, str]:
     """The scan (default: the built-in one) as a one-scan :class:`PointBatch` with seeded random labels
     (timing needs no truth), and its name."""
     from lidarseg_cli.bench.scan import bench_scan
     from lidarseg_cli.data.batch import collate
 
     source = bench_scan(scan)
-    labels = np.random.default_rng(seed).integers(0, 19, source.points.shape[0])
+    labels = np.random.default_rng(seed).integers(0, num_classes, source.points.shape[0])
     return collate([{"points": source.points, "labels": labels}]).to(device), source.name
 
 
@@ -207,8 +207,8 @@ def benchmark_models(
     registry = PluginRegistry()
     names = list(backends) if backends else registry.names("backends")
     names = ["native", *[n for n in names if n != "native"]]  # first: the reference for parity and ratios
-    batch, scan_name = load_scan(scan, dev)
     reference, model_info = build_bench_model(preset, voxel_size)
+    batch, scan_name = load_scan(scan, dev, num_classes=model_info["num_classes"])
     reference = reference.to(dev)
     state = copy.deepcopy(reference.state_dict())
     hooks = capabilities_of(reference).require_voxel_profile(f"{model_info['family']} ({preset})")

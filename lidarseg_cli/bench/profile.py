@@ -36,13 +36,13 @@ from lidarseg_cli.errors import ConfigError
 SCHEMA = "lidarseg.profile/1"
 
 
-def _read_batch(scan: Path | None, device: torch.device, seed: int) -> tuple[Any, str]:
+def _read_batch(scan: Path | None, device: torch.device, seed: int, num_classes: int) -> tuple[Any, str]:
     """Read + collate the scan (default: the built-in one) with seeded random labels; and its name."""
     from lidarseg_cli.bench.scan import bench_scan
     from lidarseg_cli.data.batch import collate
 
     source = bench_scan(scan, what="profile")
-    labels = np.random.default_rng(seed).integers(0, 19, source.points.shape[0])
+    labels = np.random.default_rng(seed).integers(0, num_classes, source.points.shape[0])
     return collate([{"points": source.points, "labels": labels}]).to(device), source.name
 
 
@@ -103,7 +103,7 @@ def profile_model(
     data_times = []
     for _ in range(max(1, repeats)):
         start = time.perf_counter()
-        batch, scan_label = _read_batch(scan, dev, seed)
+        batch, scan_label = _read_batch(scan, dev, seed, num_classes)
         sync()
         data_times.append(time.perf_counter() - start)
 
