@@ -2,7 +2,7 @@
 
     python benchmarks/bench_memory.py [--sweeps 30] [--spacing 2] [--variants 18-w16 34-w32] [--threads 1]
 
-The scan: ``--sweeps`` real SemanticKITTI scans (../shared/data/semantickitti, cycled), each turned
+The scan: ``--sweeps`` real SemanticKITTI scans (tests/data/semantickitti, cycled), each turned
 by a random yaw and placed ``--spacing`` m further along x (a drive of stacked sweeps that share no
 voxel: the worst case for the voxel count), with the real labels. Every case runs in its own
 process, so its peak RSS (``ru_maxrss``) is its own:
@@ -35,7 +35,7 @@ import numpy as np
 import torch
 
 REPO = Path(__file__).resolve().parents[1]
-SEQUENCE = REPO.parent / "shared" / "data" / "semantickitti" / "sequences" / "00"
+SEQUENCE = REPO / "tests" / "data" / "semantickitti" / "sequences" / "00"
 VOXEL_SIZE = 0.05  # the SemanticKITTI presets'
 TRAIN_CAP = 80_000  # dataset.max_voxels of the SemanticKITTI presets
 SMALL = 3  # sweeps of the runs that measure the per-voxel cost of the one-pass paths

@@ -4,7 +4,7 @@
 
 Builds each preset's model with random weights (speed does not depend on them), runs the eval-mode
 forward (every original point gets logits, back-projection included) on SemanticKITTI 00/000000
-from ../shared/data, and prints the median seconds per scan and scans/s, one JSON line per preset.
+from tests/data, and prints the median seconds per scan and scans/s, one JSON line per preset.
 """
 
 from __future__ import annotations
@@ -24,7 +24,7 @@ from lidarseg_cli.engine.build import build_model, label_space
 from lidarseg_cli.engine.device import load_backend
 from lidarseg_cli.models import count_parameters
 
-SCAN = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "semantickitti" / "sequences" / "00"
+SCAN = Path(__file__).resolve().parents[1] / "tests" / "data" / "semantickitti" / "sequences" / "00"
 DEFAULT = [
     "minkunet-18-w16",
     "minkunet-34-w32",

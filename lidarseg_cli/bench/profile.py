@@ -70,7 +70,7 @@ def profile_model(
     voxel_size: float | None = None,
     seed: int = 0,
 ) -> dict[str, Any]:
-    """Profile ``config``'s model on ``scan`` (default: the shared real scan, else a synthetic one)."""
+    """Profile ``config``'s model on ``scan`` (default: the built-in synthetic scan of ``bench.scan``)."""
     from lidarseg_cli.backends import nn as snn
     from lidarseg_cli.backends.base import SparseTensor
     from lidarseg_cli.engine.build import label_space, model_options
