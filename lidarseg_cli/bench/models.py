@@ -29,7 +29,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from lidarseg_cli.bench.ops import _cpu_model
+from lidarseg_cli.bench.ops import cpu_model
 from lidarseg_cli.models.api import capabilities_of
 from lidarseg_cli.models.losses import supervised_loss
 
@@ -305,7 +305,7 @@ def benchmark_models(
         "environment": {
             "torch": torch.__version__,
             "python": platform.python_version(),
-            "cpu": _cpu_model(),
+            "cpu": cpu_model(),
             "platform": sys.platform,
         },
         "results": rows,

@@ -45,7 +45,8 @@ def load_backend(name: str) -> SparseBackend:
     return PluginRegistry().load("backends", name)  # type: ignore[no-any-return]
 
 
-def _cpu_model() -> str:
+def cpu_model() -> str:
+    """The CPU model name from /proc/cpuinfo (platform.processor() as a fallback) for benchmark documents."""
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():
             if line.startswith("model name"):
@@ -153,7 +154,7 @@ def benchmark_ops(
             "torch": torch.__version__,
             "python": platform.python_version(),
             "threads": torch.get_num_threads(),
-            "cpu": _cpu_model(),
+            "cpu": cpu_model(),
             "device": str(dev) if dev.type != "cuda" else torch.cuda.get_device_name(dev),
         },
         "matmul_ceiling_gflops": ceilings,

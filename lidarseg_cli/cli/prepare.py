@@ -139,11 +139,11 @@ def _run(
     extra: dict[str, Any] | None = None,
     verify: bool = False,
 ) -> None:
-    from lidarseg_cli.datasets.cache import DEFAULT_COMPRESSION, _layout
+    from lidarseg_cli.datasets.cache import DEFAULT_COMPRESSION, check_compression
     from lidarseg_cli.plugins import PluginRegistry
 
     try:
-        _layout(compression or DEFAULT_COMPRESSION, 1, 0)
+        check_compression(compression or DEFAULT_COMPRESSION)
     except ValueError as exc:
         raise UsageError(str(exc), hint="--compression none|lzf|gzip1..gzip9") from None
     spec = PluginRegistry().load("datasets", dataset)

@@ -305,8 +305,8 @@ def _shard_scan(ref: ScanRef, parts: Path) -> dict[str, Any]:
         return {"error": exc.message, "hint": exc.hint, "scan_id": ref.scan_id}
 
 
-def _mp_context() -> multiprocessing.context.BaseContext:
-    # fork is fast, but unsafe once torch (threads) is loaded in the parent: then use spawn.
+def mp_context() -> multiprocessing.context.BaseContext:
+    """The multiprocessing context of reader pools: fork (fast), or spawn once torch (threads) is loaded."""
     if "torch" in sys.modules or sys.platform == "win32":
         return multiprocessing.get_context("spawn")
     return multiprocessing.get_context("fork")
@@ -320,7 +320,7 @@ def _run(tasks: list[ScanRef], parts: Path, workers: int, init: tuple[Any, ...])
             yield _shard_scan(ref, parts)
         return
     pool = ProcessPoolExecutor(
-        max_workers=workers, mp_context=_mp_context(), initializer=_init_pool_worker, initargs=(os.getpid(), *init)
+        max_workers=workers, mp_context=mp_context(), initializer=_init_pool_worker, initargs=(os.getpid(), *init)
     )
     try:
         pending: set[Future[dict[str, Any]]] = set()
@@ -338,6 +338,11 @@ def _run(tasks: list[ScanRef], parts: Path, workers: int, init: tuple[Any, ...])
                 yield fut.result()
     finally:
         pool.shutdown(wait=True, cancel_futures=True)
+
+
+def check_compression(compression: str) -> None:
+    """ValueError (with the accepted names) unless ``compression`` is a filter the cache can write."""
+    _layout(compression, 1, 0)
 
 
 def _layout(compression: str, total: int, chunk_rows: int) -> tuple[int | None, dict[str, Any]]:

@@ -511,9 +511,9 @@ def ensure_synthetic(cfg: Any, *, workers: int = 1, progress: Callable[[str, int
     bar = progress("synthetic scans", len(tasks)) if progress and tasks else None
     try:
         if workers > 1 and len(tasks) > 1:
-            from lidarseg_cli.datasets.cache import _mp_context
+            from lidarseg_cli.datasets.cache import mp_context
 
-            with _mp_context().Pool(workers) as pool:
+            with mp_context().Pool(workers) as pool:
                 for _ in pool.imap_unordered(_scan_task, tasks, chunksize=1):
                     if bar:
                         bar.advance(1)
