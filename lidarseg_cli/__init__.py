@@ -2,42 +2,20 @@
 
 from __future__ import annotations
 
-import os
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
-    from lidarseg_cli.api import Inferencer
+    from lidarseg_cli.api import load as load
 
 __version__ = "0.1.0"
 __all__ = ["__version__", "load"]
 
 
-def load(
-    checkpoint: str | os.PathLike[str],
-    device: str = "auto",
-    *,
-    backend: str | None = None,
-    overrides: list[str] | None = None,
-    amp: bool = False,
-    tta: bool = False,
-    sensor: str | None = None,
-    strict: bool = False,
-) -> Inferencer:
-    """Restore a checkpoint for inference from Python: ``seg = lidarseg_cli.load("best.pt", device="cpu")``.
+def __getattr__(name: str) -> Any:
+    """``lidarseg_cli.load`` (the Python API, :func:`lidarseg_cli.api.load`), imported on first use so that
+    ``import lidarseg_cli`` and the CLI's start stay free of torch and numpy."""
+    if name == "load":
+        from lidarseg_cli.api import load
 
-    ``seg.predict(points)`` labels an ``(N, 4)`` array, ``seg.predict_file(path)`` any file ``lidarseg infer``
-    reads; the options are :func:`lidarseg_cli.api.load`'s. Torch is imported here, not by ``import
-    lidarseg_cli``, so the CLI still starts without it.
-    """
-    from lidarseg_cli import api
-
-    return api.load(
-        checkpoint,
-        device,
-        backend=backend,
-        overrides=overrides,
-        amp=amp,
-        tta=tta,
-        sensor=sensor,
-        strict=strict,
-    )
+        return load
+    raise AttributeError(f"module 'lidarseg_cli' has no attribute {name!r}")
