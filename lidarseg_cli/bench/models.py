@@ -7,7 +7,8 @@ native (max abs and relative error), training iterations/s (forward, loss, backw
 inference scans/s and the peak memory (resident set size on CPU, read from ``/proc/self/status``
 after resetting the high-water mark; ``max_memory_allocated`` on CUDA). Timings are the median of
 ``repeats`` runs after ``warmup`` with the inter-quartile spread, and the backends are *interleaved*
-(run 1 of every backend, then run 2, ...) so that load from other jobs hits all of them alike.
+(run 1 of every backend, then run 2, ...) so that load from other jobs hits all of them alike;
+precisions run one after the other, float32 first (:func:`precision_groups`).
 
 The floor: the GEMM FLOPs of one forward are counted from this scan's kernel-map pairs
 (``2 × pairs × C_in × C_out`` per sparse conv, the centre identity included, plus the per-site
@@ -183,6 +184,22 @@ class _Runner:
             return self.model(batch)  # type: ignore[no-any-return]
 
 
+def precision_groups(runners: Sequence[tuple[dict[str, Any], _Runner]]) -> list[list[tuple[dict[str, Any], _Runner]]]:
+    """The runners grouped by precision, float32 first, each group keeping the backends' order.
+
+    Every precision is timed on its own, after the previous one has finished: a float32 training
+    step right after a bfloat16 one in the same process ran 8.6–11.2 s instead of 6.4–6.9 s
+    (MinkUNet-34-W32, 2 threads; elementwise ops and batch norm 3–10× slower, not explained by
+    denormals or page faults alone), while one precision per process — what a training run is —
+    never does that. Backends stay interleaved within a precision, which is what the ratios
+    between them need.
+    """
+    groups: dict[torch.dtype | None, list[tuple[dict[str, Any], _Runner]]] = {}
+    for row, runner in runners:
+        groups.setdefault(runner.amp_dtype, []).append((row, runner))
+    return [groups[k] for k in sorted(groups, key=lambda d: d is not None)]
+
+
 def _sync(device: torch.device) -> Callable[[], None]:
     return (lambda: torch.cuda.synchronize(device)) if device.type == "cuda" else (lambda: None)
 
@@ -328,29 +345,30 @@ def benchmark_models(
                 }
             runners.append((row, runner))
 
-    for kind in ("infer", "train"):
-        step: Callable[[_Runner], Any] = (
-            (lambda r: r.train_step(batch)) if kind == "train" else (lambda r: r.infer_step(batch))
-        )
-        for row, runner in runners:  # warm-up and peak memory, one backend at a time
-            say(f"{runner.name} {row['precision']}: {kind} warm-up")
-            mem: dict[str, float | None] = {}
-            with peak_memory(dev, mem):
-                step(runner)
+    for group in precision_groups(runners):
+        for kind in ("infer", "train"):
+            step: Callable[[_Runner], Any] = (
+                (lambda r: r.train_step(batch)) if kind == "train" else (lambda r: r.infer_step(batch))
+            )
+            for row, runner in group:  # warm-up and peak memory, one backend at a time
+                say(f"{runner.name} {row['precision']}: {kind} warm-up")
+                mem: dict[str, float | None] = {}
+                with peak_memory(dev, mem):
+                    step(runner)
+                    sync()
+                for _ in range(max(0, warmup - 1)):
+                    step(runner)
                 sync()
-            for _ in range(max(0, warmup - 1)):
-                step(runner)
-            sync()
-            row.setdefault("memory", {})[kind] = mem
-        for rep in range(repeats):  # interleaved timed runs
-            for row, runner in runners:
-                say(f"{runner.name} {row['precision']}: {kind} run {rep + 1}/{repeats}")
-                start = time.perf_counter()
-                step(runner)
-                sync()
-                runner.times[kind].append(time.perf_counter() - start)
-        for row, runner in runners:
-            row[kind] = _summary(runner.times[kind])
+                row.setdefault("memory", {})[kind] = mem
+            for rep in range(repeats):  # interleaved timed runs
+                for row, runner in group:
+                    say(f"{runner.name} {row['precision']}: {kind} run {rep + 1}/{repeats}")
+                    start = time.perf_counter()
+                    step(runner)
+                    sync()
+                    runner.times[kind].append(time.perf_counter() - start)
+            for row, runner in group:
+                row[kind] = _summary(runner.times[kind])
 
     say("matmul ceiling (after)")
     for d in ceiling_dtypes:
@@ -382,6 +400,7 @@ def benchmark_models(
             "optimizer": f"AdamW(lr={lr})",
             "voxel_cap": None,
             "interleaved": True,
+            "precisions": "timed one after the other, float32 first",
         },
         "environment": {
             "torch": torch.__version__,
