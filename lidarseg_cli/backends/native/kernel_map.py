@@ -2,9 +2,10 @@
 
 Coordinates are packed into int64 keys (:func:`lidarseg_cli.backends.points.pack_keys`, linear in
 every field). A submanifold map sorts the keys once (voxelized and downsampled coordinates are
-already sorted, so usually not even that) and answers the queries of all offsets with a single
-``torch.searchsorted``; only half of the non-centre offsets are searched because the pairs of
-``-d`` are the pairs of ``d`` with input and output swapped, and the centre offset is the identity.
+already sorted, so usually not even that) and looks up only half of the non-centre offsets, because
+the pairs of ``-d`` are the pairs of ``d`` with input and output swapped and the centre offset is the
+identity: with a vectorised ``torch.searchsorted``, or on large CPU scans with numba installed a
+merge join (:mod:`~lidarseg_cli.backends.native.maps_numba`).
 A strided map derives the candidate output of every (input, offset) arithmetically and numbers
 the outputs with one ``torch.unique``.
 """
@@ -13,12 +14,13 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field, replace
-from typing import Any
+from typing import Any, Literal
 
 import torch
 
 from lidarseg_cli.backends.base import Triple
 from lidarseg_cli.backends.grid import BIAS, RADIX
+from lidarseg_cli.backends.native import maps_numba
 from lidarseg_cli.backends.points import check_coords, offset_key, pack_keys, unpack_keys
 
 
@@ -68,16 +70,24 @@ def kernel_index(d: tuple[int, int, int], kernel: Triple) -> int:
     return (d[0] * kernel[1] + d[1]) * kernel[2] + d[2]
 
 
+MapMethod = Literal["auto", "torch", "numba"]
+
+
 def build_submanifold(
-    coords: torch.Tensor, kernel: Triple, keys: torch.Tensor | None = None, assume_sorted: bool = False
+    coords: torch.Tensor,
+    kernel: Triple,
+    keys: torch.Tensor | None = None,
+    assume_sorted: bool = False,
+    method: MapMethod = "auto",
 ) -> KernelMap:
     """Map of a stride-1 convolution with an odd kernel centred on every active site.
 
-    Offsets sharing ``(d0, d1)`` are answered by one ``searchsorted`` for the lowest ``d2`` followed
-    by a walk through the sorted keys (the neighbours along the last axis are adjacent there), so
-    a 3³ kernel needs 5 searches instead of 26; the walk runs for all rows at once (vectorised, a
-    few dozen tensor ops whatever the kernel). ``keys``/``assume_sorted`` let callers pass the
-    packed keys they already have (e.g. from ``torch.unique``).
+    Only the offsets below the centre are looked up (the others are their mirror images, the
+    centre is the identity). Large scans on CPU use the numba merge join of
+    :mod:`~lidarseg_cli.backends.native.maps_numba` when numba is installed, everything else the
+    torch search of :func:`_half_pairs_torch`; both give the same map. ``keys``/``assume_sorted``
+    let callers pass the packed keys they already have (e.g. from ``torch.unique``); ``method``
+    picks the builder (``auto``: numba where :func:`maps_numba.wanted` says so).
     """
     n = int(coords.shape[0])
     volume = math.prod(kernel)
@@ -91,39 +101,15 @@ def build_submanifold(
     empty = torch.empty(0, dtype=torch.int64, device=device)
     if n == 0 or centre == 0:
         return KernelMap(empty, empty, (), centre, n, n, coords, coords)
-    r0, r1, r2 = (k // 2 for k in kernel)
-    k2 = kernel[2]
-    rows = [(a, b) for a in range(kernel[0]) for b in range(kernel[1])]
-    rows = rows[: centre // k2 + 1]  # rows holding kernel indices below the centre
-    deltas = torch.tensor([offset_key((a - r0, b - r1, -r2)) for a, b in rows], dtype=torch.int64, device=device)
-    low = keys[None, :] + deltas[:, None]  # [R, N], every row sorted
-    p = torch.searchsorted(keys, low, out_int32=True)
-    # a sentinel past the end replaces clamping the positions; it equals no key
-    ext = torch.cat([keys, keys.new_full((1,), torch.iinfo(torch.int64).max)])
-    # walk along the last axis for all rows at once: candidate t of row r sits at p + (#hits before t)
-    cand: list[torch.Tensor] = []
-    hits: list[torch.Tensor] = []
-    for t in range(k2):
-        hit = ext[p] == (low + t if t else low)
-        cand.append(p)
-        hits.append(hit)
-        if t + 1 < k2:
-            p = p + hit
-    mask = torch.stack(hits, 1).reshape(len(rows) * k2, n)[:centre]  # row = kernel index
-    pos = torch.stack(cand, 1).reshape(len(rows) * k2, n)[:centre]
-    counts = mask.sum(1).tolist()
-    flat = mask.reshape(-1).nonzero().squeeze(1)  # one pass: row-major, so grouped by kernel index
-    half_pairs = int(flat.numel())
-    in_idx = torch.empty(2 * half_pairs, dtype=torch.int64, device=device)
-    out_idx = torch.empty(2 * half_pairs, dtype=torch.int64, device=device)
-    src, dst = out_idx[half_pairs:], in_idx[half_pairs:]  # the mirrored half: src → dst swapped
-    torch.remainder(flat, n, out=dst)
-    src.copy_(pos.reshape(-1)[flat])
+    if method == "numba" or (method == "auto" and maps_numba.wanted(n, device)):
+        src, dst, counts = maps_numba.half_pairs(keys, _row_deltas(kernel), kernel[2], centre)
+    else:
+        src, dst, counts = _half_pairs_torch(keys, kernel)
+    half_pairs = int(src.numel())
     if perm is not None:
-        src.copy_(perm[src])
-        dst.copy_(perm[dst])
-    in_idx[:half_pairs] = src
-    out_idx[:half_pairs] = dst
+        src, dst = perm[src], perm[dst]
+    in_idx = torch.cat([src, dst])  # first half: offset d (in = the neighbour); second: its mirror -d
+    out_idx = torch.cat([dst, src])
     segments: list[tuple[int, int, int]] = []
     start = 0
     for h, count in enumerate(counts):
@@ -133,6 +119,55 @@ def build_submanifold(
         start += count
     segments.sort(key=lambda s: s[1])
     return KernelMap(in_idx, out_idx, tuple(segments), centre, n, n, coords, coords)
+
+
+def _row_deltas(kernel: Triple) -> list[int]:
+    """Key offsets of the lowest last-axis position of every ``(d0, d1)`` kernel row up to the centre's."""
+    r0, r1, r2 = (k // 2 for k in kernel)
+    rows = [(a, b) for a in range(kernel[0]) for b in range(kernel[1])][: math.prod(kernel) // 2 // kernel[2] + 1]
+    return [offset_key((a - r0, b - r1, -r2)) for a, b in rows]
+
+
+def _half_pairs_torch(keys: torch.Tensor, kernel: Triple) -> tuple[torch.Tensor, torch.Tensor, list[int]]:
+    """``(src, dst, counts)`` of the offsets below the centre by vectorised search in sorted ``keys``.
+
+    Offsets sharing ``(d0, d1)`` are answered by one ``searchsorted`` for the lowest ``d2`` followed
+    by a walk through the sorted keys (the neighbours along the last axis are adjacent there), so a
+    3³ kernel needs 4 searches instead of 13: the centre's own row needs none, its lower neighbours
+    sit at most ``r2`` places before each key. The walk runs for all rows at once.
+    """
+    n = int(keys.numel())
+    device = keys.device
+    centre = math.prod(kernel) // 2
+    r2, k2 = kernel[2] // 2, kernel[2]
+    deltas = torch.tensor(_row_deltas(kernel), dtype=torch.int64, device=device)
+    n_rows = int(deltas.numel())  # rows holding kernel indices below the centre; the last one is the centre's
+    low = keys[None, :] + deltas[:, None]  # [R, N], every row sorted
+    first = torch.empty(n_rows, n, dtype=torch.int32, device=device)
+    if n_rows > 1:
+        torch.searchsorted(keys, low[:-1], out_int32=True, out=first[:-1])
+    last = torch.arange(n, dtype=torch.int32, device=device)
+    for back in range(1, r2 + 1):  # keys are unique: count the keys in [key - r2, key) before each key
+        shift = min(back, n)
+        before = torch.cat([keys.new_full((shift,), torch.iinfo(torch.int64).min), keys[: n - shift]])
+        last -= (before >= low[-1]).to(torch.int32)
+    first[-1] = last
+    # a sentinel past the end replaces clamping the positions; it equals no key
+    ext = torch.cat([keys, keys.new_full((1,), torch.iinfo(torch.int64).max)])
+    mask = torch.empty(n_rows, k2, n, dtype=torch.bool, device=device)
+    pos = torch.empty(n_rows, k2, n, dtype=torch.int32, device=device)
+    p = first
+    for t in range(k2):  # candidate t of row r sits at p + (#hits before t)
+        pos[:, t] = p
+        torch.eq(ext[p], low + t if t else low, out=mask[:, t])
+        if t + 1 < k2:
+            p = p + mask[:, t]
+    flat_mask = mask.view(n_rows * k2, n)[:centre]  # row = kernel index
+    counts = flat_mask.sum(1).tolist()
+    flat = flat_mask.reshape(-1).nonzero().squeeze(1)  # one pass: row-major, so grouped by kernel index
+    dst = torch.remainder(flat, n)
+    src = pos.view(n_rows * k2, n)[:centre].reshape(-1)[flat].to(torch.int64)
+    return src, dst, counts
 
 
 def build_strided(coords: torch.Tensor, kernel: Triple, stride: Triple, padding: Triple) -> KernelMap:
