@@ -28,11 +28,12 @@ def torchrun(work: Path, *extra: str, timeout: float = 90) -> subprocess.Complet
     return subprocess.run(cmd, capture_output=True, text=True, timeout=timeout)
 
 
-def launched(work: Path, *extra: str, timeout: float = 90) -> subprocess.CompletedProcess[str]:
-    """The ``--nproc`` launcher around the tiny script (2 ranks)."""
+def launched(work: Path, *extra: str, timeout: float = 90, grace_s: float = 15) -> subprocess.CompletedProcess[str]:
+    """The ``--nproc`` launcher around the tiny script (2 ranks); ``grace_s``: the launcher's wait for the
+    other ranks after a rank failed, before it stops them."""
     code = (
         "import sys; from lidarseg_cli.engine.distributed import launch; "
-        f"sys.exit(launch(2, [sys.executable, {str(SCRIPT)!r}, *sys.argv[1:]], grace_s=15))"
+        f"sys.exit(launch(2, [sys.executable, {str(SCRIPT)!r}, *sys.argv[1:]], grace_s={grace_s}))"
     )
     cmd = [sys.executable, "-c", code, "--work", str(work), *extra]
     return subprocess.run(cmd, capture_output=True, text=True, timeout=timeout)
@@ -97,7 +98,11 @@ def test_sigterm_on_one_rank_saves_once_and_resume_matches(ddp_run: Path, tmp_pa
 @pytest.mark.parametrize("how", ["SIGKILL", "SIGSTOP"])
 def test_a_dead_or_hung_rank_ends_the_run_with_a_clear_error(tmp_path: Path, how: str) -> None:
     started = time.monotonic()
-    proc = launched(tmp_path / how, "--signal-rank", "1", "--signal-step", "2", "--signal", how, "--timeout", "4")
+    # a stopped rank never exits by itself: the launcher stops it when the grace after rank 0's failure is
+    # over, so a short one there; with a killed rank, rank 0 itself must notice the loss within the grace
+    grace = 1 if how == "SIGSTOP" else 15
+    args = ("--signal-rank", "1", "--signal-step", "2", "--signal", how, "--timeout", "4")
+    proc = launched(tmp_path / how, *args, grace_s=grace)
     assert time.monotonic() - started < 60
     assert proc.returncode != 0
     lines = [line for line in proc.stderr.splitlines() if line.startswith("lidarseg: error: rank 0")]
@@ -106,6 +111,8 @@ def test_a_dead_or_hung_rank_ends_the_run_with_a_clear_error(tmp_path: Path, how
     assert "Traceback" not in proc.stderr
     if how == "SIGKILL":
         assert "rank 1 was killed by SIGKILL" in proc.stderr and proc.returncode == 128 + 9
+    else:
+        assert "rank 1 did not exit after rank failure; stopping it" in proc.stderr, proc.stderr[-3000:]
 
 
 def test_a_bad_scan_on_one_rank_stops_every_rank_at_the_same_step(tmp_path: Path) -> None:
