@@ -18,7 +18,6 @@ from dataclasses import dataclass, replace
 from typing import Annotated, Any, ClassVar
 
 import torch
-import torch.nn.functional as F
 from pydantic import Field, model_validator
 from torch import nn
 
@@ -101,7 +100,7 @@ def _shortcut(in_channels: int, out_channels: int) -> Projection | None:
 
 
 def _residual(out: SparseTensor, identity: SparseTensor) -> SparseTensor:
-    return out.replace(F.relu(out.feats + identity.feats))
+    return out.replace((out.feats + identity.feats).relu_())  # in place on the fresh sum: one buffer less
 
 
 class BasicBlock(nn.Module):
