@@ -60,6 +60,28 @@ def run_cli(
     )
 
 
+def train_on_kitti(work: Path, *sets: str, iterations: int = 2) -> Path:
+    """``lidarseg train -p minkunet-18-w16`` (a fresh interpreter) for ``iterations`` steps of batch 1 on the
+    real SemanticKITTI sample (0.4 m voxels, seed 1) into ``work``; returns its ``last.pt``.
+
+    ``sets``: more ``--set`` overrides, after the defaults (e.g. another model family).
+    """
+    base = [
+        f'dataset.root="{SEMANTICKITTI_ROOT}"',
+        'dataset.splits={train = ["00"], val = ["00"]}',
+        "dataset.voxel_size=0.4",
+        "dataset.cache=false",
+        f"train.iterations={iterations}",
+        "train.batch_size=1",
+        f"train.val_interval={iterations}",
+        "train.seed=1",
+    ]
+    args = ["train", "-p", "minkunet-18-w16", *[a for s in (*base, *sets) for a in ("--set", s)], "-w", str(work)]
+    proc = run_cli(*args, "--device", "cpu", cwd=work)
+    assert proc.returncode == 0, proc.stderr
+    return work / "last.pt"
+
+
 def make_fake_distribution(site: Path, name: str, version: str, entry_points: dict[str, dict[str, str]]) -> Path:
     """Write a minimal ``*.dist-info`` with entry points into ``site`` (a directory on sys.path).
 

@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 import torch
 from datasets2.pc_writers import write_las, write_pcd, write_ply
-from test_train_eval_infer import SEQ, data_overrides, run_json
+from test_train_eval_infer import SEQ, run_json
 
 from lidarseg_cli.cli.app import main
 from lidarseg_cli.datasets.semantickitti import INFO
@@ -25,13 +25,9 @@ from lidarseg_cli.engine.predictions import PREDICTIONS_MANIFEST, to_raw_labels
 
 
 @pytest.fixture(scope="module")
-def ckpt(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """A MinkUNet-18-W16 checkpoint trained for 2 steps by ``lidarseg train`` (as in test_train_eval_infer)."""
-    work = tmp_path_factory.mktemp("train")
-    args = ["train", "-p", "minkunet-18-w16", *data_overrides(2), "-w", str(work), "--device", "cpu"]
-    proc = subprocess.run([sys.executable, "-m", "lidarseg_cli", *args], capture_output=True, text=True, cwd=work)
-    assert proc.returncode == 0, proc.stderr
-    return work / "last.pt"
+def ckpt(minkunet_ckpt: Path) -> Path:
+    """A MinkUNet-18-W16 checkpoint trained for 2 steps by ``lidarseg train`` (tests/conftest.py, shared)."""
+    return minkunet_ckpt
 
 
 @pytest.fixture(scope="module")

@@ -1,7 +1,7 @@
 """The Python API (``lidarseg_cli.load``) gives the labels of ``lidarseg infer`` on the real SemanticKITTI scans.
 
-A MinkUNet-18-W16 checkpoint is trained for 2 steps by ``lidarseg train`` (as the ``ckpt`` fixture of
-tests/cli/test_infer_formats.py does); ``lidarseg infer`` then labels the 3 real scans through the CLI,
+A MinkUNet-18-W16 checkpoint trained for 2 steps by ``lidarseg train`` (``minkunet_ckpt`` of tests/conftest.py,
+shared with the CLI, ONNX and Rerun tests); ``lidarseg infer`` then labels the 3 real scans through the CLI,
 in both formats, and every API call must return exactly the arrays of its files.
 """
 
@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from helpers import KITTI_SEQ, SEMANTICKITTI_ROOT, kitti_scan, require_test_data, run_cli
+from helpers import KITTI_SEQ, kitti_scan, require_test_data, run_cli, train_on_kitti
 
 import lidarseg_cli
 from lidarseg_cli.api import Inferencer
@@ -24,26 +24,9 @@ from lidarseg_cli.errors import DataError, UsageError
 SCANS = 3
 
 
-def _train(work: Path) -> Path:
-    sets = [
-        f'dataset.root="{SEMANTICKITTI_ROOT}"',
-        'dataset.splits={train = ["00"], val = ["00"]}',
-        "dataset.voxel_size=0.4",
-        "dataset.cache=false",
-        "train.iterations=2",
-        "train.batch_size=1",
-        "train.val_interval=2",
-        "train.seed=1",
-    ]
-    args = ["train", "-p", "minkunet-18-w16", *[a for s in sets for a in ("--set", s)], "-w", str(work)]
-    proc = run_cli(*args, "--device", "cpu", cwd=work)
-    assert proc.returncode == 0, proc.stderr
-    return work / "last.pt"
-
-
 @pytest.fixture(scope="module")
-def ckpt(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    return _train(tmp_path_factory.mktemp("train"))
+def ckpt(minkunet_ckpt: Path) -> Path:
+    return minkunet_ckpt  # tests/conftest.py: trained once per session
 
 
 @pytest.fixture(scope="module")
@@ -165,22 +148,7 @@ def test_a_plugin_model_through_the_api_with_tiled_inference(tmp_path: Path) -> 
     """The example plugin's ``tinyvoxel`` (declares tiling) trained by the CLI: the API's labels equal
     ``infer``'s, also when ``eval.max_voxels`` makes both tile the scan."""
     require_test_data(KITTI_SEQ)
-    sets = [
-        "model.family=tinyvoxel",
-        "model.variant=base",
-        f'dataset.root="{SEMANTICKITTI_ROOT}"',
-        'dataset.splits={train = ["00"], val = ["00"]}',
-        "dataset.voxel_size=0.4",
-        "dataset.cache=false",
-        "train.iterations=2",
-        "train.batch_size=1",
-        "train.val_interval=2",
-        "eval.max_voxels=4000",
-    ]
-    args = ["train", "-p", "minkunet-18-w16", *[a for s in sets for a in ("--set", s)], "-w", str(tmp_path)]
-    proc = run_cli(*args, "--device", "cpu", cwd=tmp_path)
-    assert proc.returncode == 0, proc.stderr
-    ckpt = tmp_path / "last.pt"
+    ckpt = train_on_kitti(tmp_path, "model.family=tinyvoxel", "model.variant=base", "eval.max_voxels=4000")
     out = tmp_path / "pred"
     proc = run_cli("infer", "-c", str(ckpt), str(kitti_scan(0)), "-o", str(out), "--format", "npy", "--device", "cpu")
     assert proc.returncode == 0, proc.stderr

@@ -10,37 +10,11 @@ from pathlib import Path
 
 import numpy as np
 import onnx
-from helpers import KITTI_SEQ, SEMANTICKITTI_ROOT, kitti_scan, run_cli
+from helpers import KITTI_SEQ, kitti_scan, run_cli
 
 
-def _train(work: Path) -> Path:
-    sets = [
-        f'dataset.root="{SEMANTICKITTI_ROOT}"',
-        'dataset.splits={train = ["00"], val = ["00"]}',
-        "dataset.voxel_size=0.4",
-        "dataset.cache=false",
-        "train.iterations=2",
-        "train.batch_size=1",
-        "train.val_interval=2",
-        "train.seed=1",
-    ]
-    proc = run_cli(
-        "train",
-        "-p",
-        "minkunet-18-w16",
-        *[a for s in sets for a in ("--set", s)],
-        "-w",
-        str(work),
-        "--device",
-        "cpu",
-        cwd=work,
-    )
-    assert proc.returncode == 0, proc.stderr
-    return work / "last.pt"
-
-
-def test_export_check_and_torch_free_infer(tmp_path: Path, torchless_venv: Path) -> None:
-    ckpt = _train(tmp_path)
+def test_export_check_and_torch_free_infer(tmp_path: Path, torchless_venv: Path, minkunet_ckpt: Path) -> None:
+    ckpt = minkunet_ckpt  # tests/conftest.py: 2 steps of ``lidarseg train``, shared with other tests
     model = tmp_path / "model.onnx"
     proc = run_cli("export", "-c", str(ckpt), "-o", str(model), "--check", str(kitti_scan(0)), "--json")
     assert proc.returncode == 0, proc.stderr

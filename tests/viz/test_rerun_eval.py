@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from helpers import KITTI_SEQ, SEMANTICKITTI_ROOT, require_test_data
+from helpers import KITTI_SEQ, require_test_data
 
 from lidarseg_cli.cli.app import main
 from lidarseg_cli.datasets.semantickitti import INFO
@@ -27,14 +27,9 @@ def run_json(capsys: pytest.CaptureFixture[str], args: list[str]) -> dict:
 
 
 @pytest.fixture(scope="module")
-def checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    work = tmp_path_factory.mktemp("robust")
-    sets = [f'dataset.root="{SEMANTICKITTI_ROOT}"', 'dataset.splits={train = ["00"], val = ["00"]}',
-            "dataset.voxel_size=0.4", "dataset.cache=false", "train.iterations=2", "train.batch_size=1",
-            "train.val_interval=2", "train.checkpoint_interval=2", "train.seed=1"]  # fmt: skip
-    args = ["train", "-p", "minkunet-18-w16", *[a for s in sets for a in ("--set", s)], "-w", str(work)]
-    assert main([*args, "--device", "cpu", "--json"]) == 0
-    return work / "last.pt"
+def checkpoint(minkunet_ckpt: Path) -> Path:
+    """MinkUNet-18-W16 after 2 steps of ``lidarseg train`` on the real scans (tests/conftest.py, shared)."""
+    return minkunet_ckpt
 
 
 def test_eval_corruptions_clean_equals_plain_eval_and_premade_sets(checkpoint: Path, tmp_path: Path, capsys) -> None:
