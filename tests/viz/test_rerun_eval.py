@@ -32,9 +32,26 @@ def checkpoint(minkunet_ckpt: Path) -> Path:
     return minkunet_ckpt
 
 
-def test_eval_corruptions_clean_equals_plain_eval_and_premade_sets(checkpoint: Path, tmp_path: Path, capsys) -> None:
-    base = ["eval", "-c", str(checkpoint), "--device", "cpu"]
+@pytest.fixture
+def one_scan_root(tmp_path: Path) -> Path:
+    """A SemanticKITTI root holding only scan 000000 of the real sample (with its labels): the 14 evaluations
+    of the corruptions test below run on one scan instead of three."""
+    seq = tmp_path / "one-scan" / "sequences" / "00"
+    for folder, name in (("velodyne", "000000.bin"), ("labels", "000000.label")):
+        (seq / folder).mkdir(parents=True)
+        shutil.copyfile(SEQ / folder / name, seq / folder / name)
+    return tmp_path / "one-scan"
+
+
+def test_eval_corruptions_clean_equals_plain_eval_and_premade_sets(
+    checkpoint: Path, one_scan_root: Path, tmp_path: Path, capsys
+) -> None:
+    seq = one_scan_root / "sequences" / "00"
+    base = ["eval", "-c", str(checkpoint), "--device", "cpu", "--set", f"dataset.root={json.dumps(str(one_scan_root))}"]
     plain = run_json(capsys, base)
+    labelled = INFO.map_labels(np.fromfile(seq / "labels" / "000000.label", dtype=np.uint32)) != 255
+    assert plain["num_points"] == int(labelled.sum())  # the one scan of --set dataset.root
+    assert plain["miou"] > 0  # so that the RR below is a real ratio
     doc = run_json(capsys, [*base, "--corruptions", "beam_missing,fog", "--severities", "1,3"])
     assert doc["schema"] == "lidarseg.robustness/1" and doc["clean_miou"] == plain["miou"]
     assert doc["mce"] is None and "baseline" in doc["ce_note"] and doc["severities"] == [1, 3]
@@ -51,9 +68,9 @@ def test_eval_corruptions_clean_equals_plain_eval_and_premade_sets(checkpoint: P
     # a fake pre-made tree in the SemanticKITTI-C layout holding the clean files: every cell = clean
     root = tmp_path / "SemanticKITTI-C"
     light = root / "beam_missing" / "light"
-    shutil.copytree(SEQ / "velodyne", light / "velodyne")
-    shutil.copytree(SEQ / "labels", light / "labels")
-    shutil.copytree(SEQ / "velodyne", root / "fog" / "light" / "velodyne")  # no labels: the clean ones fit
+    shutil.copytree(seq / "velodyne", light / "velodyne")
+    shutil.copytree(seq / "labels", light / "labels")
+    shutil.copytree(seq / "velodyne", root / "fog" / "light" / "velodyne")  # no labels: the clean ones fit
     pre = run_json(capsys, [*base, "--corruptions", "beam_missing,fog", "--severities", "1",
                             "--corrupted-root", str(root)])  # fmt: skip
     assert pre["protocol"]["source"] == "pre-made"
