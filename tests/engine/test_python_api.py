@@ -105,7 +105,7 @@ def test_nonfinite_points_follow_infers_rule(seg: Inferencer, ckpt: Path, tmp_pa
 
 
 def test_tta_and_sensor_options(seg: Inferencer, ckpt: Path) -> None:
-    points = np.fromfile(kitti_scan(2), dtype=np.float32).reshape(-1, 4)
+    points = np.fromfile(kitti_scan(2), dtype=np.float32).reshape(-1, 4)[::4]  # TTA: 36 passes, on 31k points
     plain = seg.predict(points)
     assert seg.predict(points, tta=False).tobytes() == plain.tobytes()
     with_tta = seg.predict(points, tta=True)
