@@ -2,9 +2,13 @@
 
 from __future__ import annotations
 
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
+
+REPO = Path(__file__).resolve().parents[1]
 
 
 @pytest.fixture
@@ -24,3 +28,15 @@ def minkunet_ckpt(tmp_path_factory: pytest.TempPathFactory) -> Path:
     from helpers import train_on_kitti  # imports torch: only where the fixture is used
 
     return train_on_kitti(tmp_path_factory.mktemp("minkunet-ckpt"))
+
+
+@pytest.fixture(scope="session")
+def lidarseg_wheel(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The toolbox's wheel, built once per session from this checkout (``pip wheel --no-deps
+    --no-build-isolation``); installed by the fresh venvs of tests/plugins and tests/export."""
+    out = tmp_path_factory.mktemp("lidarseg-wheel")
+    cmd = [sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", "--no-build-isolation", "-w", str(out), str(REPO)]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, f"building the lidarseg wheel failed\n{proc.stdout[-3000:]}\n{proc.stderr[-3000:]}"
+    (wheel,) = out.glob("lidarseg-*.whl")
+    return wheel

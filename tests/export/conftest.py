@@ -1,6 +1,7 @@
 """A fresh virtual environment WITHOUT torch: numpy, onnxruntime, the toolbox's core dependencies except
-torch, and the toolbox's wheel (built from this checkout with ``--no-deps --no-build-isolation``,
-installed ``--no-deps``). One per session; ``lidarseg infer -c FILE.onnx`` must run there."""
+torch, and the toolbox's wheel (``lidarseg_wheel`` of tests/conftest.py: built from this checkout with
+``--no-deps --no-build-isolation``, installed ``--no-deps``). One per session; ``lidarseg infer -c FILE.onnx``
+must run there."""
 
 from __future__ import annotations
 
@@ -30,7 +31,7 @@ def _ok(*args: str | Path, env: dict[str, str] | None = None) -> subprocess.Comp
 
 
 @pytest.fixture(scope="session")
-def torchless_venv(tmp_path_factory: pytest.TempPathFactory) -> Path:
+def torchless_venv(tmp_path_factory: pytest.TempPathFactory, lidarseg_wheel: Path) -> Path:
     """The venv's ``bin`` folder (its ``python`` and ``lidarseg``)."""
     base = tmp_path_factory.mktemp("torchless")
     root = base / "venv"
@@ -39,9 +40,7 @@ def torchless_venv(tmp_path_factory: pytest.TempPathFactory) -> Path:
     env = {k: v for k, v in os.environ.items() if k not in ("VIRTUAL_ENV", "PYTHONPATH")}
     env.update(PIP_NO_INPUT="1", PIP_DISABLE_PIP_VERSION_CHECK="1")
     _ok(python, "-m", "pip", "install", "-q", *_requirements(), env=env)
-    _ok(sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", "--no-build-isolation", "-w", base / "wheels", REPO)
-    wheel = next((base / "wheels").glob("lidarseg-*.whl"))
-    _ok(python, "-m", "pip", "install", "-q", "--no-deps", wheel, env=env)
+    _ok(python, "-m", "pip", "install", "-q", "--no-deps", lidarseg_wheel, env=env)  # tests/conftest.py
     probe = subprocess.run([python, "-c", "import torch"], capture_output=True, text=True)
     assert probe.returncode != 0, "the torch-free venv must not have torch"
     return root / "bin"

@@ -2,8 +2,9 @@
 
 One venv per test session (``fresh_venv``): ``python -m venv``, then ``torch==2.13.0`` (pinned and
 installed first, so that pip takes the local CPU build and never resolves a plain ``torch``), then
-the toolbox's wheel (built from this checkout) with its dependencies, ``pytest`` and ``hatchling``
-(the plugins are built without build isolation, so nothing is fetched per build). Everything runs
+the toolbox's wheel (built from this checkout once per session, ``lidarseg_wheel`` of tests/conftest.py)
+with its dependencies, ``pytest`` and ``hatchling`` (the plugins are built without build isolation, so
+nothing is fetched per build). Everything runs
 as subprocesses of that venv: nothing of the development environment leaks in.
 """
 
@@ -18,9 +19,6 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-
-REPO = Path(__file__).resolve().parents[2]
-"""The toolbox's repository root (its ``pyproject.toml``)."""
 
 TORCH = "torch==2.13.0"
 """The torch release the venv gets; pinned so that pip uses the local build."""
@@ -113,7 +111,7 @@ class FreshVenv:
 
 
 @pytest.fixture(scope="session")
-def fresh_venv(tmp_path_factory: pytest.TempPathFactory) -> FreshVenv:
+def fresh_venv(tmp_path_factory: pytest.TempPathFactory, lidarseg_wheel: Path) -> FreshVenv:
     """A new venv with lidarseg installed from the wheel of this checkout (built once per session)."""
     base = tmp_path_factory.mktemp("fresh-venv")
     venv = FreshVenv(root=base / "venv", wheels=base / "wheels", home=base / "home")
@@ -127,7 +125,5 @@ def fresh_venv(tmp_path_factory: pytest.TempPathFactory) -> FreshVenv:
             "install python3-venv"
         )
     venv.pip("install", TORCH)  # first and pinned: the local CPU build, never a resolved plain `torch`
-    venv.pip("install", "hatchling>=1.24", "pytest>=8")
-    wheel = venv.build_wheel(REPO)
-    venv.pip("install", wheel)
+    venv.pip("install", "hatchling>=1.24", "pytest>=8", lidarseg_wheel)  # the wheel: tests/conftest.py
     return venv
