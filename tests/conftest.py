@@ -40,3 +40,16 @@ def lidarseg_wheel(tmp_path_factory: pytest.TempPathFactory) -> Path:
     assert proc.returncode == 0, f"building the lidarseg wheel failed\n{proc.stdout[-3000:]}\n{proc.stderr[-3000:]}"
     (wheel,) = out.glob("lidarseg-*.whl")
     return wheel
+
+
+@pytest.fixture(scope="session")
+def minkunet_kitti_labels(minkunet_ckpt: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """``lidarseg infer -c`` ``minkunet_ckpt`` on the real sequence 00 (``--format label``): the folder of its
+    raw ``NNNNNN.label`` predictions; shared by the API and ONNX tests, which must leave it unchanged."""
+    from helpers import KITTI_SEQ, require_test_data, run_cli
+
+    out = tmp_path_factory.mktemp("minkunet-infer-label")
+    args = ["infer", "-c", str(minkunet_ckpt), str(require_test_data(KITTI_SEQ)), "-o", str(out), "--format", "label"]
+    proc = run_cli(*args, "--device", "cpu")
+    assert proc.returncode == 0, proc.stderr
+    return out / "sequences" / "00" / "predictions"

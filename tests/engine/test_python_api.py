@@ -30,16 +30,14 @@ def ckpt(minkunet_ckpt: Path) -> Path:
 
 
 @pytest.fixture(scope="module")
-def infer_out(ckpt: Path, tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
-    """``lidarseg infer`` on the real sequence through the CLI: raw ``.label`` files and ``.npy`` train ids."""
+def infer_out(ckpt: Path, minkunet_kitti_labels: Path, tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    """``lidarseg infer`` on the real sequence through the CLI: raw ``.label`` files (``minkunet_kitti_labels``
+    of tests/conftest.py, shared with the ONNX test) and ``.npy`` train ids."""
     require_test_data(KITTI_SEQ)
-    outs: dict[str, Path] = {}
-    for fmt in ("label", "npy"):
-        out = tmp_path_factory.mktemp(f"infer_{fmt}")
-        proc = run_cli("infer", "-c", str(ckpt), str(KITTI_SEQ), "-o", str(out), "--format", fmt, "--device", "cpu")
-        assert proc.returncode == 0, proc.stderr
-        outs[fmt] = out / "sequences" / "00" / "predictions"
-    return outs
+    out = tmp_path_factory.mktemp("infer_npy")
+    proc = run_cli("infer", "-c", str(ckpt), str(KITTI_SEQ), "-o", str(out), "--format", "npy", "--device", "cpu")
+    assert proc.returncode == 0, proc.stderr
+    return {"label": minkunet_kitti_labels, "npy": out / "sequences" / "00" / "predictions"}
 
 
 @pytest.fixture(scope="module")

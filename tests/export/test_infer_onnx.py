@@ -13,7 +13,9 @@ import onnx
 from helpers import KITTI_SEQ, kitti_scan, run_cli
 
 
-def test_export_check_and_torch_free_infer(tmp_path: Path, torchless_venv: Path, minkunet_ckpt: Path) -> None:
+def test_export_check_and_torch_free_infer(
+    tmp_path: Path, torchless_venv: Path, minkunet_ckpt: Path, minkunet_kitti_labels: Path
+) -> None:
     ckpt = minkunet_ckpt  # tests/conftest.py: 2 steps of ``lidarseg train``, shared with other tests
     model = tmp_path / "model.onnx"
     proc = run_cli("export", "-c", str(ckpt), "-o", str(model), "--check", str(kitti_scan(0)), "--json")
@@ -25,8 +27,7 @@ def test_export_check_and_torch_free_infer(tmp_path: Path, torchless_venv: Path,
     assert json.loads(meta["lidarseg.voxel_size"]) == [0.4] * 3
     assert len(json.loads(meta["lidarseg.class_names"])) == 19 and json.loads(meta["lidarseg.train_to_raw"])
     assert json.loads(meta["lidarseg.preprocess"])["kind"] == "voxel"
-    ref = tmp_path / "pt"
-    assert run_cli("infer", "-c", str(ckpt), str(KITTI_SEQ), "-o", str(ref), "--device", "cpu").returncode == 0
+    ref = minkunet_kitti_labels  # tests/conftest.py: ``lidarseg infer -c last.pt`` on the real sequence
     out = tmp_path / "onnx"
     env = {k: v for k, v in os.environ.items() if k not in ("VIRTUAL_ENV", "PYTHONPATH")}
     env["PATH"] = f"{torchless_venv}{os.pathsep}{env['PATH']}"
@@ -43,7 +44,9 @@ def test_export_check_and_torch_free_infer(tmp_path: Path, torchless_venv: Path,
         timeout=300,
     )
     assert proc.returncode == 0, proc.stderr
-    for a in sorted((ref / "sequences" / "00" / "predictions").glob("*.label")):
+    labels = sorted(ref.glob("*.label"))
+    assert len(labels) == 3, labels
+    for a in labels:
         b = out / "sequences" / "00" / "predictions" / a.name
         la, lb = np.fromfile(a, dtype=np.uint32), np.fromfile(b, dtype=np.uint32)
         assert la.shape == lb.shape and (la == lb).mean() >= 0.999, a.name
