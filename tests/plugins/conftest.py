@@ -48,7 +48,10 @@ class FreshVenv:
 
     def env(self) -> dict[str, str]:
         """The environment of the venv's processes: its bin first, no trace of the calling venv."""
-        env = {k: v for k, v in os.environ.items() if k not in ("VIRTUAL_ENV", "PYTHONPATH", "PYTHONHOME")}
+        # PYTHONDONTWRITEBYTECODE goes too: the packages are installed --no-compile (see fresh_venv), so the
+        # venv's interpreters write the bytecode of what they import, once
+        drop = ("VIRTUAL_ENV", "PYTHONPATH", "PYTHONHOME", "PYTHONDONTWRITEBYTECODE")
+        env = {k: v for k, v in os.environ.items() if k not in drop}
         env.update(
             PATH=f"{self.bin}{os.pathsep}{env.get('PATH', '')}",
             OMP_NUM_THREADS="1",
@@ -124,6 +127,7 @@ def fresh_venv(tmp_path_factory: pytest.TempPathFactory, lidarseg_wheel: Path) -
             f"{(made.stderr or made.stdout).strip().splitlines()[-1:] or 'no output'}); on Debian/Ubuntu "
             "install python3-venv"
         )
-    venv.pip("install", TORCH)  # first and pinned: the local CPU build, never a resolved plain `torch`
-    venv.pip("install", "hatchling>=1.24", "pytest>=8", lidarseg_wheel)  # the wheel: tests/conftest.py
+    # --no-compile: byte-compiling all of torch at install time costs more than compiling what the tests import
+    venv.pip("install", "--no-compile", TORCH)  # first and pinned: the local CPU build, never a resolved plain `torch`
+    venv.pip("install", "--no-compile", "hatchling>=1.24", "pytest>=8", lidarseg_wheel)  # wheel: tests/conftest.py
     return venv
