@@ -39,8 +39,9 @@ def torchless_venv(tmp_path_factory: pytest.TempPathFactory, lidarseg_wheel: Pat
     python = root / "bin" / "python"
     env = {k: v for k, v in os.environ.items() if k not in ("VIRTUAL_ENV", "PYTHONPATH")}
     env.update(PIP_NO_INPUT="1", PIP_DISABLE_PIP_VERSION_CHECK="1")
-    _ok(python, "-m", "pip", "install", "-q", *_requirements(), env=env)
-    _ok(python, "-m", "pip", "install", "-q", "--no-deps", lidarseg_wheel, env=env)  # tests/conftest.py
+    # --no-compile: one process runs in this venv; it compiles only the modules it imports
+    _ok(python, "-m", "pip", "install", "-q", "--no-compile", *_requirements(), env=env)
+    _ok(python, "-m", "pip", "install", "-q", "--no-compile", "--no-deps", lidarseg_wheel, env=env)  # tests/conftest.py
     probe = subprocess.run([python, "-c", "import torch"], capture_output=True, text=True)
     assert probe.returncode != 0, "the torch-free venv must not have torch"
     return root / "bin"
