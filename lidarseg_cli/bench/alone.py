@@ -54,7 +54,7 @@ def run(
     batch, scan_name = load_scan(scan, device, num_classes=info["num_classes"])
     dtype = amp_dtype_of(device) if amp else None
     precision = "float32" if dtype is None else str(dtype).removeprefix("torch.")
-    flops = forward_gemm_flops(model, batch)
+    flops = forward_gemm_flops(build_bench_model(preset, voxel_size, registry=registry)[0], batch)  # native maps
     ceilings = [matmul_ceiling(getattr(torch, precision), device)]
     optimizer = torch.optim.AdamW(model.parameters(), lr=1e-3)
 
