@@ -82,3 +82,28 @@ def test_convolution_on_numba_maps_matches_dense_float64(monkeypatch: pytest.Mon
     up = torch.randn(ref.shape, generator=g, dtype=torch.float64)
     for a, b in zip(torch.autograd.grad(y.feats, (fs, ws), up), torch.autograd.grad(ref, (fd, wd), up), strict=True):
         torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-10)
+
+
+def test_no_writable_numba_cache_compiles_per_process(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A read-only install (numba finds no cache location) still gets the numba maps, uncached."""
+    import numba
+
+    real_njit = numba.njit
+    calls: list[bool] = []
+
+    def njit(*args, **kwargs):
+        calls.append(bool(kwargs.get("cache")))
+        if kwargs.get("cache"):
+            raise RuntimeError("cannot cache function 'merge_pairs': no locator available for file")
+        return real_njit(*args, **kwargs)
+
+    monkeypatch.setattr(numba, "njit", njit)
+    maps_numba._kernel.cache_clear()
+    try:
+        coords = real_coords(0.3)
+        assert_same_map(
+            build_submanifold(coords, (3, 3, 3), method="torch"), build_submanifold(coords, (3, 3, 3), method="numba")
+        )
+        assert calls == [True, False]
+    finally:
+        maps_numba._kernel.cache_clear()  # the next user compiles (or loads) the cached kernel again

@@ -50,7 +50,6 @@ def _kernel() -> Callable[..., Any] | None:
         warnings.warn(f"numba is installed but cannot be imported ({exc}); kernel maps use torch", stacklevel=3)
         return None
 
-    @numba.njit(cache=True, nogil=True)
     def merge_pairs(
         keys: np.ndarray, row_deltas: np.ndarray, k2: int, centre: int
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -89,7 +88,10 @@ def _kernel() -> Callable[..., Any] | None:
             at += c
         return src, dst, counts
 
-    return merge_pairs  # type: ignore[no-any-return]
+    try:
+        return numba.njit(cache=True, nogil=True)(merge_pairs)  # type: ignore[no-any-return]
+    except RuntimeError:  # no writable cache location (read-only install, no home): compile per process
+        return numba.njit(nogil=True)(merge_pairs)  # type: ignore[no-any-return]
 
 
 def half_pairs(
