@@ -15,12 +15,12 @@ fraction of it reached. Not a test: a measurement for the docs.
 from __future__ import annotations
 
 import argparse
-import contextlib
 import json
 import resource
 import statistics
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -28,19 +28,16 @@ import torch
 
 from lidarseg_cli.bench.models import (
     DEFAULT_PRESET,
+    Runner,
     amp_dtype_of,
     build_bench_model,
     floor_of,
     forward_gemm_flops,
     load_scan,
+    summarize_times,
 )
 from lidarseg_cli.bench.ops import cpu_model, matmul_ceiling
-from lidarseg_cli.models.losses import supervised_loss
 from lidarseg_cli.plugins import PluginRegistry
-
-
-def _stats(times: list[float]) -> dict[str, float]:
-    return {"median_s": statistics.median(times), "min_s": min(times), "max_s": max(times), "runs": len(times)}
 
 
 def run(
@@ -50,32 +47,20 @@ def run(
     torch.set_num_threads(threads)
     device = torch.device("cpu")
     registry = PluginRegistry()  # one per run
-    model, info = build_bench_model(preset, voxel_size, backend=registry.load("backends", backend), registry=registry)
+    sparse_backend = registry.load("backends", backend)
+    model, info = build_bench_model(preset, voxel_size, backend=sparse_backend, registry=registry)
     batch, scan_name = load_scan(scan, device, num_classes=info["num_classes"])
     dtype = amp_dtype_of(device) if amp else None
     precision = "float32" if dtype is None else str(dtype).removeprefix("torch.")
     flops = forward_gemm_flops(build_bench_model(preset, voxel_size, registry=registry)[0], batch)  # native maps
     ceilings = [matmul_ceiling(getattr(torch, precision), device)]
-    optimizer = torch.optim.AdamW(model.parameters(), lr=1e-3)
-
-    def autocast() -> Any:
-        return torch.autocast("cpu", dtype=dtype) if dtype is not None else contextlib.nullcontext()
-
-    def train() -> None:
-        model.train()
-        optimizer.zero_grad(set_to_none=True)
-        with autocast():
-            loss = supervised_loss(model, batch)
-        loss.backward()
-        optimizer.step()
-
-    def infer() -> None:
-        model.eval()
-        with torch.no_grad(), autocast():
-            model(batch)
-
+    runner = Runner(backend, sparse_backend, model, torch.optim.AdamW(model.parameters(), lr=1e-3), dtype, device)
     result: dict[str, Any] = {}
-    for kind, step in (("train", train), ("infer", infer)):
+    steps_of: dict[str, Callable[[], Any]] = {
+        "train": lambda: runner.train_step(batch),
+        "infer": lambda: runner.infer_step(batch),
+    }
+    for kind, step in steps_of.items():
         step()  # warm-up
         times, sys_s, faults = [], [], []
         for _ in range(steps):
@@ -87,7 +72,7 @@ def run(
             sys_s.append(after.ru_stime - before.ru_stime)
             faults.append(after.ru_minflt - before.ru_minflt)
         result[kind] = {
-            **_stats(times),
+            **summarize_times(times),
             "kernel_s_median": statistics.median(sys_s),
             "minor_faults_median": statistics.median(faults),
         }

@@ -140,7 +140,7 @@ def floor_of(flops_forward: int, ceiling_gflops: float, train_s: float, infer_s:
 
 
 # -- timing ------------------------------------------------------------------------------------
-def _summary(times: list[float]) -> dict[str, float]:
+def summarize_times(times: list[float]) -> dict[str, float]:
     q = np.percentile(times, [25, 75]) if len(times) > 1 else [times[0], times[0]]
     med = statistics.median(times)
     return {
@@ -154,8 +154,8 @@ def _summary(times: list[float]) -> dict[str, float]:
 
 
 @dataclass
-class _Runner:
-    """One backend's model, optimizer and step functions for one precision."""
+class Runner:
+    """One backend's model, optimizer and step functions for one precision (also used by ``bench.alone``)."""
 
     name: str
     backend: Any
@@ -184,7 +184,7 @@ class _Runner:
             return self.model(batch)  # type: ignore[no-any-return]
 
 
-def precision_groups(runners: Sequence[tuple[dict[str, Any], _Runner]]) -> list[list[tuple[dict[str, Any], _Runner]]]:
+def precision_groups(runners: Sequence[tuple[dict[str, Any], Runner]]) -> list[list[tuple[dict[str, Any], Runner]]]:
     """The runners grouped by precision, float32 first, each group keeping the backends' order.
 
     Every precision is timed on its own, after the previous one has finished: a float32 training
@@ -194,7 +194,7 @@ def precision_groups(runners: Sequence[tuple[dict[str, Any], _Runner]]) -> list[
     never does that. Backends stay interleaved within a precision, which is what the ratios
     between them need.
     """
-    groups: dict[torch.dtype | None, list[tuple[dict[str, Any], _Runner]]] = {}
+    groups: dict[torch.dtype | None, list[tuple[dict[str, Any], Runner]]] = {}
     for row, runner in runners:
         groups.setdefault(runner.amp_dtype, []).append((row, runner))
     return [groups[k] for k in sorted(groups, key=lambda d: d is not None)]
@@ -301,7 +301,7 @@ def benchmark_models(
     ceilings = {d: [matmul_ceiling(getattr(torch, d), dev)] for d in ceiling_dtypes}
 
     rows: list[dict[str, Any]] = []
-    runners: list[tuple[dict[str, Any], _Runner]] = []
+    runners: list[tuple[dict[str, Any], Runner]] = []
     native_logits: torch.Tensor | None = None
     for name in names:
         try:
@@ -325,7 +325,7 @@ def benchmark_models(
                 dev
             )  # runs on this backend
             model.load_state_dict(state)
-            runner = _Runner(name, backend, model, torch.optim.AdamW(model.parameters(), lr=lr), dtype, dev)
+            runner = Runner(name, backend, model, torch.optim.AdamW(model.parameters(), lr=lr), dtype, dev)
             say(f"{name} {label}: parity")
             try:
                 logits = runner.infer_step(batch).float()
@@ -347,7 +347,7 @@ def benchmark_models(
 
     for group in precision_groups(runners):
         for kind in ("infer", "train"):
-            step: Callable[[_Runner], Any] = (
+            step: Callable[[Runner], Any] = (
                 (lambda r: r.train_step(batch)) if kind == "train" else (lambda r: r.infer_step(batch))
             )
             for row, runner in group:  # warm-up and peak memory, one backend at a time
@@ -368,7 +368,7 @@ def benchmark_models(
                     sync()
                     runner.times[kind].append(time.perf_counter() - start)
             for row, runner in group:
-                row[kind] = _summary(runner.times[kind])
+                row[kind] = summarize_times(runner.times[kind])
 
     say("matmul ceiling (after)")
     for d in ceiling_dtypes:

@@ -4,12 +4,12 @@ from __future__ import annotations
 
 import torch
 
-from lidarseg_cli.bench.models import _Runner, precision_groups
+from lidarseg_cli.bench.models import Runner, precision_groups
 
 
-def _runner(name: str, amp: torch.dtype | None) -> tuple[dict[str, str], _Runner]:
+def _runner(name: str, amp: torch.dtype | None) -> tuple[dict[str, str], Runner]:
     model = torch.nn.Linear(1, 1)
-    runner = _Runner(name, None, model, torch.optim.SGD(model.parameters(), lr=0.1), amp, torch.device("cpu"))
+    runner = Runner(name, None, model, torch.optim.SGD(model.parameters(), lr=0.1), amp, torch.device("cpu"))
     return {"backend": name}, runner
 
 
