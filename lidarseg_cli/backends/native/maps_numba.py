@@ -16,7 +16,6 @@ The walk runs on one thread and releases the GIL.
 
 from __future__ import annotations
 
-import importlib.util
 import os
 import warnings
 from collections.abc import Callable
@@ -38,16 +37,17 @@ def wanted(n_sites: int, device: torch.device) -> bool:
         return False
     if os.environ.get(ENV, "auto").strip().lower() == "torch":
         return False
-    return importlib.util.find_spec("numba") is not None and _kernel() is not None
+    return _kernel() is not None
 
 
 @lru_cache(maxsize=1)
 def _kernel() -> Callable[..., Any] | None:
-    """The compiled merge join, or ``None`` (with one warning) when numba is installed but unusable."""
+    """The compiled merge join, or ``None``: numba not installed, or installed but unusable (one warning)."""
     try:
         import numba
-    except Exception as exc:  # e.g. a numba too old for the installed numpy
-        warnings.warn(f"numba is installed but cannot be imported ({exc}); kernel maps use torch", stacklevel=3)
+    except Exception as exc:  # not installed (silently), or e.g. a numba too old for the installed numpy
+        if not (isinstance(exc, ModuleNotFoundError) and exc.name == "numba"):
+            warnings.warn(f"numba is installed but cannot be imported ({exc}); kernel maps use torch", stacklevel=3)
         return None
 
     def merge_pairs(
