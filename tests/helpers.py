@@ -60,13 +60,10 @@ def run_cli(
     )
 
 
-def train_on_kitti(work: Path, *sets: str, iterations: int = 2) -> Path:
-    """``lidarseg train -p minkunet-18-w16`` (a fresh interpreter) for ``iterations`` steps of batch 1 on the
-    real SemanticKITTI sample (0.4 m voxels, seed 1) into ``work``; returns its ``last.pt``.
-
-    ``sets``: more ``--set`` overrides, after the defaults (e.g. another model family).
-    """
-    base = [
+def kitti_train_sets(iterations: int) -> list[str]:
+    """``--set`` values for a short run on the real SemanticKITTI sample: sequence 00 for training and
+    validation, 0.4 m voxels, no cache, ``iterations`` steps of batch 1, one validation at the end, seed 1."""
+    return [
         f'dataset.root="{SEMANTICKITTI_ROOT}"',
         'dataset.splits={train = ["00"], val = ["00"]}',
         "dataset.voxel_size=0.4",
@@ -76,6 +73,15 @@ def train_on_kitti(work: Path, *sets: str, iterations: int = 2) -> Path:
         f"train.val_interval={iterations}",
         "train.seed=1",
     ]
+
+
+def train_on_kitti(work: Path, *sets: str, iterations: int = 2) -> Path:
+    """``lidarseg train -p minkunet-18-w16`` (a fresh interpreter) for ``iterations`` steps of batch 1 on the
+    real SemanticKITTI sample (0.4 m voxels, seed 1) into ``work``; returns its ``last.pt``.
+
+    ``sets``: more ``--set`` overrides, after the defaults (e.g. another model family).
+    """
+    base = kitti_train_sets(iterations)
     args = ["train", "-p", "minkunet-18-w16", *[a for s in (*base, *sets) for a in ("--set", s)], "-w", str(work)]
     proc = run_cli(*args, "--device", "cpu", cwd=work)
     assert proc.returncode == 0, proc.stderr

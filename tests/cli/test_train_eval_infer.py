@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from helpers import KITTI_SEQ, SEMANTICKITTI_ROOT, require_test_data
+from helpers import KITTI_SEQ, SEMANTICKITTI_ROOT, kitti_train_sets, require_test_data
 
 from lidarseg_cli.cli.app import main
 from lidarseg_cli.datasets.semantickitti import INFO
@@ -28,18 +28,7 @@ ITERATIONS = 24
 
 
 def data_overrides(iterations: int = ITERATIONS) -> list[str]:
-    sets = [
-        f'dataset.root="{DATA}"',
-        'dataset.splits={train = ["00"], val = ["00"]}',
-        "dataset.voxel_size=0.4",
-        "dataset.cache=false",
-        f"train.iterations={iterations}",
-        "train.batch_size=1",
-        f"train.val_interval={iterations}",
-        "train.checkpoint_interval=8",
-        "train.log_interval=1",
-        "train.seed=1",
-    ]
+    sets = [*kitti_train_sets(iterations), "train.checkpoint_interval=8", "train.log_interval=1"]
     return [arg for s in sets for arg in ("--set", s)]
 
 
