@@ -15,6 +15,7 @@ from lidarseg_cli.cli.app import main
 from lidarseg_cli.config.presets import flatten, parse_override, resolve
 from lidarseg_cli.config.schema import RunConfig
 from lidarseg_cli.errors import ConfigError, ExitCode
+from lidarseg_cli.plugins import PluginRegistry
 
 MINKUNET_PRESETS = [f"minkunet-{v}" for v in ("18-w16", "18-w20", "18-w32", "34-w32", "50-w32", "101-w32")]
 
@@ -160,6 +161,7 @@ def test_every_shipped_preset_resolves_against_the_installed_plugins() -> None:
 
     builtin = [p.name for p in list_presets() if p.source == "builtin"]
     assert len(builtin) > 30
+    registry = PluginRegistry()  # the installed plugins, discovered once (a new registry per preset re-reads them all)
     for name in builtin:
-        result = resolve(name)  # validates and checks every plugin name
+        result = resolve(name, registry=registry)  # validates and checks every plugin name
         assert result.config.description, f"preset {name} has no description"

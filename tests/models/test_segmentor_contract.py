@@ -96,7 +96,7 @@ def test_every_shipped_preset_s_model_options_validate() -> None:
     """What presets (and the checkpoints made from them) pass a family stays valid."""
     registry = PluginRegistry()
     for info in list_presets():
-        config = resolve(info.name).config
+        config = resolve(info.name, registry=registry).config
         options_model = get_family(config.model.family, registry).options
         assert options_model is not None, config.model.family
         options_model.parse(model_options(config, None, registry=registry))

@@ -13,9 +13,12 @@ from hypothesis import strategies as st
 from lidarseg_cli.config.presets import parse_override, resolve, validate
 from lidarseg_cli.datasets.base import ScanRef, decode_kitti_scan
 from lidarseg_cli.errors import LidarsegError
+from lidarseg_cli.plugins import PluginRegistry
 
 REF = ScanRef("00/000000", Path("velodyne/000000.bin"), Path("labels/000000.label"))
 FAST = settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+REGISTRY = PluginRegistry()
+"""The installed plugins, discovered once for every example (a new registry per resolve re-reads them all)."""
 
 
 @FAST
@@ -64,7 +67,7 @@ keys = st.sampled_from(
 @given(sets=st.lists(st.tuples(keys, toml_scalars), max_size=4))
 def test_preset_overrides(sets: list[tuple[str, str]]) -> None:
     with contextlib.suppress(LidarsegError):
-        resolve("quickstart", [f"{k}={v}" for k, v in sets])
+        resolve("quickstart", [f"{k}={v}" for k, v in sets], registry=REGISTRY)
 
 
 @FAST
@@ -74,7 +77,7 @@ def test_preset_files(tmp_path_factory: pytest.TempPathFactory, text: str) -> No
     path = folder / "fuzz.toml"
     path.write_text(text, encoding="utf-8")
     with contextlib.suppress(LidarsegError):
-        resolve(str(path))
+        resolve(str(path), registry=REGISTRY)
 
 
 @FAST
