@@ -21,12 +21,16 @@ The voxel cap of training presets is not applied: every backend sees the same vo
 
 from __future__ import annotations
 
+import collections
 import contextlib
 import copy
 import ctypes
+import json
 import platform
 import statistics
+import subprocess
 import sys
+import tempfile
 import time
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
@@ -36,7 +40,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from lidarseg_cli.bench.ops import cpu_model, matmul_ceiling
+from lidarseg_cli.bench.ops import cpu_model, matmul_ceiling, sync_of
 from lidarseg_cli.models.api import capabilities_of
 from lidarseg_cli.models.losses import supervised_loss
 from lidarseg_cli.plugins import PluginRegistry
@@ -200,10 +204,6 @@ def precision_groups(runners: Sequence[tuple[dict[str, Any], Runner]]) -> list[l
     return [groups[k] for k in sorted(groups, key=lambda d: d is not None)]
 
 
-def _sync(device: torch.device) -> Callable[[], None]:
-    return (lambda: torch.cuda.synchronize(device)) if device.type == "cuda" else (lambda: None)
-
-
 def load_scan(scan: Path | None, device: torch.device, seed: int = 0, num_classes: int = 19) -> tuple[Any, str]:
     """The scan (default: the built-in one) as a one-scan :class:`PointBatch` with seeded random labels
     (timing needs no truth), and its name."""
@@ -264,6 +264,15 @@ def _precisions(caps: Any, device: torch.device, amp: bool) -> list[tuple[str, t
     return out
 
 
+@dataclass
+class _Planned:
+    """One (backend, precision) of the run: its row of the result, and what runs it."""
+
+    row: dict[str, Any]
+    backend: Any
+    dtype: torch.dtype | None
+
+
 def benchmark_models(
     backends: Sequence[str] | None = None,
     preset: str = DEFAULT_PRESET,
@@ -277,32 +286,32 @@ def benchmark_models(
     lr: float = 1e-3,
     progress: Callable[[str], None] | None = None,
     *,
+    isolate: bool = True,
     registry: PluginRegistry,
 ) -> dict[str, Any]:
     """Run the model-level benchmark; returns a JSON-serialisable document body (``lidarseg.bench/1``).
 
     ``backends=None`` means every backend installed in the ``lidarseg.backends`` group.
+    ``isolate``: every backend and precision in a process of its own (``python -m
+    lidarseg_cli.bench.alone``), one after the other, float32 first — the state a training run is in.
+    Otherwise all models live in this process and their runs are interleaved, which spreads load
+    from other jobs evenly over the backends but lets their heaps disturb each other.
     """
     say = progress or (lambda _msg: None)
     dev = torch.device(device)
     torch.set_num_threads(threads)
-    sync = _sync(dev)
     names = list(backends) if backends else registry.names("backends")
     names = ["native", *[n for n in names if n != "native"]]  # first: the reference for parity and ratios
     reference, model_info = build_bench_model(preset, voxel_size, registry=registry)
     batch, scan_name = load_scan(scan, dev, num_classes=model_info["num_classes"])
     reference = reference.to(dev)
-    state = copy.deepcopy(reference.state_dict())
     hooks = capabilities_of(reference).require_voxel_profile(f"{model_info['family']} ({preset})")
     num_voxels = int(hooks.voxelize(batch).coords.shape[0])
     flops = forward_gemm_flops(reference, batch)
     ceiling_dtypes = ["float32"] + ([str(amp_dtype_of(dev)).removeprefix("torch.")] if amp else [])
-    say("matmul ceiling (before)")
-    ceilings = {d: [matmul_ceiling(getattr(torch, d), dev)] for d in ceiling_dtypes}
 
     rows: list[dict[str, Any]] = []
-    runners: list[tuple[dict[str, Any], Runner]] = []
-    native_logits: torch.Tensor | None = None
+    planned: list[_Planned] = []
     for name in names:
         try:
             backend = registry.load("backends", name)
@@ -319,31 +328,115 @@ def benchmark_models(
         for label, dtype, refusal in _precisions(caps, dev, amp):
             row: dict[str, Any] = {"backend": name, "precision": label, "available": not refusal, "reason": refusal}
             rows.append(row)
-            if refusal:
-                continue
-            model = build_bench_model(preset, voxel_size, backend=backend, registry=registry)[0].to(
-                dev
-            )  # runs on this backend
-            model.load_state_dict(state)
-            runner = Runner(name, backend, model, torch.optim.AdamW(model.parameters(), lr=lr), dtype, dev)
-            say(f"{name} {label}: parity")
-            try:
-                logits = runner.infer_step(batch).float()
-                sync()
-            except Exception as exc:
-                row.update(available=False, reason=f"{type(exc).__name__}: {exc}")
-                continue
-            if name == "native" and dtype is None:
-                native_logits = logits
-            if native_logits is not None:
-                diff = (logits - native_logits).abs()
-                scale = float(native_logits.abs().max())
-                row["parity"] = {
-                    "max_abs": float(diff.max()),
-                    "max_rel": float(diff.max()) / max(scale, 1e-30),
-                    "reference": "native float32",
-                }
-            runners.append((row, runner))
+            if not refusal:
+                planned.append(_Planned(row, backend, dtype))
+
+    settings = {"isolated": isolate, "interleaved": not isolate}
+    if isolate:
+        del reference
+        ceilings = _run_isolated(planned, preset, scan, voxel_size, threads, repeats, warmup, dev, lr, say)
+        settings["precisions"] = "one process per backend and precision, float32 first"
+    else:
+        state = copy.deepcopy(reference.state_dict())
+        ceilings = _run_interleaved(planned, state, batch, preset, voxel_size, repeats, warmup, dev, lr, say, registry)
+        settings["precisions"] = "timed one after the other, float32 first"
+    ceilings = {d: v for d, v in ceilings.items() if d in ceiling_dtypes and v}
+    ceiling = {d: max(v) for d, v in ceilings.items()}
+    for row in rows:
+        if "train" in row:
+            dtype_name = row["precision"].removeprefix("amp-")
+            row["floor"] = floor_of(
+                flops["conv"] + flops["linear"], ceiling[dtype_name], row["train"]["median_s"], row["infer"]["median_s"]
+            )
+    base = {r["precision"]: r for r in rows if r["backend"] == "native" and "train" in r}
+    native32 = base.get("float32")
+    for row in rows:
+        if "train" in row and native32 is not None:
+            row["native_fp32_speedup_over_this"] = {
+                "train": native32["train"]["per_s"] / row["train"]["per_s"],
+                "infer": native32["infer"]["per_s"] / row["infer"]["per_s"],
+            }
+    return {
+        "model": model_info,
+        "scan": {"name": scan_name, "path": scan_name, "points": int(batch.points.shape[0]), "voxels": num_voxels},
+        "settings": {
+            "threads": threads,
+            "repeats": repeats,
+            "warmup": warmup,
+            "amp": amp,
+            "device": str(dev),
+            "optimizer": f"AdamW(lr={lr})",
+            "voxel_cap": None,
+            **settings,
+        },
+        "environment": {
+            "torch": torch.__version__,
+            "python": platform.python_version(),
+            "cpu": cpu_model(),
+            "platform": sys.platform,
+        },
+        "gemm_flops": {
+            "forward_conv_gflop": flops["conv"] / 1e9,
+            "forward_linear_gflop": flops["linear"] / 1e9,
+            "forward_gflop": (flops["conv"] + flops["linear"]) / 1e9,
+            "train_gflop": 3 * (flops["conv"] + flops["linear"]) / 1e9,
+            "rule": "2 x pairs x C_in x C_out per sparse conv (centre included) + 2 x rows x in x out per Linear; "
+            "train = 3 x forward",
+        },
+        "matmul_ceiling_gflops": {
+            d: {"before": v[0], "after": v[-1], "used": max(v), "measurements": len(v)} for d, v in ceilings.items()
+        },
+        "results": rows,
+    }
+
+
+def _parity(logits: torch.Tensor, reference: torch.Tensor) -> dict[str, Any]:
+    diff = (logits - reference).abs()
+    scale = float(reference.abs().max())
+    return {
+        "max_abs": float(diff.max()),
+        "max_rel": float(diff.max()) / max(scale, 1e-30),
+        "reference": "native float32",
+    }
+
+
+def _run_interleaved(
+    planned: Sequence[_Planned],
+    state: dict[str, torch.Tensor],
+    batch: Any,
+    preset: str,
+    voxel_size: float | None,
+    repeats: int,
+    warmup: int,
+    dev: torch.device,
+    lr: float,
+    say: Callable[[str], None],
+    registry: PluginRegistry,
+) -> dict[str, list[float]]:
+    """Every model in this process, runs interleaved per precision; fills the rows, returns the ceilings."""
+    sync = sync_of(dev)
+    dtypes = sorted({str(p.dtype or torch.float32).removeprefix("torch.") for p in planned})
+    say("matmul ceiling (before)")
+    ceilings = {d: [matmul_ceiling(getattr(torch, d), dev)] for d in dtypes}
+    runners: list[tuple[dict[str, Any], Runner]] = []
+    native_logits: torch.Tensor | None = None
+    for plan in planned:
+        row, name = plan.row, plan.row["backend"]
+        model = build_bench_model(preset, voxel_size, backend=plan.backend, registry=registry)[0].to(dev)
+        model.load_state_dict(state)
+        runner = Runner(name, plan.backend, model, torch.optim.AdamW(model.parameters(), lr=lr), plan.dtype, dev)
+        say(f"{name} {row['precision']}: parity")
+        try:
+            logits = runner.infer_step(batch).float()
+            sync()
+        except Exception as exc:
+            row.update(available=False, reason=f"{type(exc).__name__}: {exc}")
+            continue
+        if name == "native" and plan.dtype is None:
+            native_logits = logits
+        if native_logits is not None:
+            row["parity"] = _parity(logits, native_logits)
+        runners.append((row, runner))
 
     for group in precision_groups(runners):
         for kind in ("infer", "train"):
@@ -369,56 +462,69 @@ def benchmark_models(
                     runner.times[kind].append(time.perf_counter() - start)
             for row, runner in group:
                 row[kind] = summarize_times(runner.times[kind])
-
     say("matmul ceiling (after)")
-    for d in ceiling_dtypes:
+    for d in dtypes:
         ceilings[d].append(matmul_ceiling(getattr(torch, d), dev))
-    ceiling = {d: max(v) for d, v in ceilings.items()}
-    for row in rows:
-        if "train" in row:
-            dtype = row["precision"].removeprefix("amp-")
-            row["floor"] = floor_of(
-                flops["conv"] + flops["linear"], ceiling[dtype], row["train"]["median_s"], row["infer"]["median_s"]
+    return ceilings
+
+
+def _run_isolated(
+    planned: Sequence[_Planned],
+    preset: str,
+    scan: Path | None,
+    voxel_size: float | None,
+    threads: int,
+    repeats: int,
+    warmup: int,
+    dev: torch.device,
+    lr: float,
+    say: Callable[[str], None],
+) -> dict[str, list[float]]:
+    """Every (backend, precision) in a child process (``bench.alone``); fills the rows, returns the ceilings."""
+    from lidarseg_cli.bench.alone import PROGRESS_PREFIX
+
+    ceilings: dict[str, list[float]] = {}
+    native_logits: torch.Tensor | None = None
+    order = sorted(planned, key=lambda p: p.dtype is not None)  # float32 first, backends' order kept
+    with tempfile.TemporaryDirectory(prefix="lidarseg-bench-") as tmp:
+        for i, plan in enumerate(order):
+            row, name = plan.row, plan.row["backend"]
+            out, logits_path = Path(tmp) / f"{i}.json", Path(tmp) / f"{i}.pt"
+            cmd = [sys.executable, "-m", "lidarseg_cli.bench.alone", "--backend", name, "--model", preset]
+            cmd += ["--threads", str(threads), "--repeats", str(repeats), "--warmup", str(warmup)]
+            cmd += ["--device", str(dev), "--lr", repr(lr), "--out", str(out), "--logits", str(logits_path)]
+            cmd += ["--progress"] + (["--amp"] if plan.dtype is not None else [])
+            cmd += (["--scan", str(scan)] if scan is not None else []) + (
+                ["--voxel-size", repr(voxel_size)] if voxel_size is not None else []
             )
-    base = {r["precision"]: r for r in rows if r["backend"] == "native" and "train" in r}
-    native32 = base.get("float32")
-    for row in rows:
-        if "train" in row and native32 is not None:
-            row["native_fp32_speedup_over_this"] = {
-                "train": native32["train"]["per_s"] / row["train"]["per_s"],
-                "infer": native32["infer"]["per_s"] / row["infer"]["per_s"],
-            }
-    return {
-        "model": model_info,
-        "scan": {"name": scan_name, "path": scan_name, "points": int(batch.points.shape[0]), "voxels": num_voxels},
-        "settings": {
-            "threads": threads,
-            "repeats": repeats,
-            "warmup": warmup,
-            "amp": amp,
-            "device": str(dev),
-            "optimizer": f"AdamW(lr={lr})",
-            "voxel_cap": None,
-            "interleaved": True,
-            "precisions": "timed one after the other, float32 first",
-        },
-        "environment": {
-            "torch": torch.__version__,
-            "python": platform.python_version(),
-            "cpu": cpu_model(),
-            "platform": sys.platform,
-        },
-        "gemm_flops": {
-            "forward_conv_gflop": flops["conv"] / 1e9,
-            "forward_linear_gflop": flops["linear"] / 1e9,
-            "forward_gflop": (flops["conv"] + flops["linear"]) / 1e9,
-            "train_gflop": 3 * (flops["conv"] + flops["linear"]) / 1e9,
-            "rule": "2 x pairs x C_in x C_out per sparse conv (centre included) + 2 x rows x in x out per Linear; "
-            "train = 3 x forward",
-        },
-        "matmul_ceiling_gflops": {d: {"before": v[0], "after": v[1], "used": max(v)} for d, v in ceilings.items()},
-        "results": rows,
-    }
+            say(f"{name} {row['precision']}: own process")
+            tail: collections.deque[str] = collections.deque(maxlen=8)
+            proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+            assert proc.stderr is not None
+            for line in proc.stderr:
+                if line.startswith(PROGRESS_PREFIX):
+                    say(f"{name} {row['precision']}: {line[len(PROGRESS_PREFIX) :].strip()}")
+                elif line.strip():
+                    tail.append(line.strip())
+            code = proc.wait()
+            if code != 0 or not out.is_file():
+                last = tail[-1] if tail else "no message"
+                how = f"signal {-code}" if code < 0 else f"exit status {code}"
+                row.update(available=False, reason=f"its benchmark process ended with {how}: {last}")
+                continue
+            doc = json.loads(out.read_text())
+            logits = torch.load(logits_path, weights_only=True)
+            if name == "native" and plan.dtype is None:
+                native_logits = logits
+            if native_logits is not None:
+                row["parity"] = _parity(logits, native_logits)
+            row["train"], row["infer"], row["memory"] = doc["train"], doc["infer"], doc["memory"]
+            row["matmul_ceiling_gflops"] = doc["matmul_ceiling_gflops"]
+            dtype_name = doc["precision"].removeprefix("amp-")
+            ceilings.setdefault(dtype_name, []).extend(
+                [doc["matmul_ceiling_gflops"]["before"], doc["matmul_ceiling_gflops"]["after"]]
+            )
+    return ceilings
 
 
 # -- presentation ------------------------------------------------------------------------------

@@ -73,12 +73,13 @@ def matmul_ceiling(dtype: torch.dtype, device: torch.device, size: int = 2048, r
     """GFLOP/s of a square ``torch.mm`` in ``dtype`` (the machine's practical GEMM ceiling)."""
     a = torch.randn(size, size, device=device).to(dtype)
     b = torch.randn(size, size, device=device).to(dtype)
-    t = _timeit(lambda: torch.mm(a, b), repeats, 2, _sync_fn(device))
+    t = _timeit(lambda: torch.mm(a, b), repeats, 2, sync_of(device))
     return 2 * size**3 / (t["median_ms"] * 1e-3) / 1e9
 
 
-def _sync_fn(device: torch.device) -> Callable[[], None]:
-    return torch.cuda.synchronize if device.type == "cuda" else (lambda: None)
+def sync_of(device: torch.device) -> Callable[[], None]:
+    """A function that waits for ``device`` (CUDA) or does nothing (CPU), for timing."""
+    return (lambda: torch.cuda.synchronize(device)) if device.type == "cuda" else (lambda: None)
 
 
 def _num_pairs(be: SparseBackend, x: SparseTensor, spec: dict[str, Any]) -> int | None:
@@ -111,7 +112,7 @@ def benchmark_ops(
     source = bench_scan(scan)
     torch.set_num_threads(threads)
     dev = torch.device(device)
-    sync = _sync_fn(dev)
+    sync = sync_of(dev)
     points = torch.from_numpy(source.points).to(dev)
     vox = voxelize(points, voxel_size)
     t_vox = _timeit(lambda: voxelize(points, voxel_size), repeats, 1, sync)

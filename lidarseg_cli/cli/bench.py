@@ -50,6 +50,15 @@ def bench_backend(
     repeats: Annotated[int, typer.Option("--repeats", min=1, help="Timed runs per figure (median reported).")] = 3,
     warmup: Annotated[int, typer.Option("--warmup", min=0, help="Untimed runs before timing.")] = 1,
     device: Annotated[str, typer.Option("--device", help="cpu, cuda or cuda:N.")] = "cpu",
+    isolate: Annotated[
+        bool,
+        typer.Option(
+            "--isolate/--interleave",
+            help="Model mode: run every backend and precision in a process of its own, one after the other, "
+            "as a training run is (default); or keep all models in this process and interleave their runs, "
+            "which spreads load from other jobs evenly but lets the models' heaps slow each other down.",
+        ),
+    ] = True,
     as_json: JsonOption = False,
 ) -> None:
     """Compare sparse backends on one real scan with the same weights.
@@ -58,7 +67,9 @@ def bench_backend(
     model with native's weights: availability and reason, logit parity with native (max abs and
     relative error), training iterations/s (forward, backward, AdamW step), inference scans/s and
     peak memory (RSS on CPU, allocated on CUDA), float32 and with --amp the autocast dtype; median
-    of --repeats after --warmup with the spread, backends interleaved. JSON: lidarseg.bench/1.
+    of --repeats after --warmup with the spread; the GEMM floor of the step against the matmul
+    ceiling measured in the same run. Each backend and precision runs in its own process, float32
+    first (--interleave: all in this one). JSON: lidarseg.bench/1.
 
     Per-op mode (--ops LIST): kernel-map build, forward and forward+backward per op and channel
     width, GFLOP/s against the machine's matmul ceiling. JSON: lidarseg.bench-ops/1.
@@ -94,6 +105,7 @@ def bench_backend(
         warmup=warmup,
         amp=amp,
         device=str(target),
+        isolate=isolate,
         progress=lambda msg: console.print(f"[dim]{msg}[/]"),
         registry=registry,
     )

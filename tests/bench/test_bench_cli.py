@@ -21,10 +21,12 @@ def tiny_scan(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 def test_bench_backend_all_json_and_plot(tiny_scan: Path, tmp_path: Path) -> None:
+    """Every installed backend in this one process (``--interleave``); the isolated default is tested below."""
     png = tmp_path / "bench.png"
     proc = run_cli(
         "bench-backend",
         "--all",
+        "--interleave",
         "--model",
         "minkunet-18-w16",
         "--scan",
@@ -44,6 +46,7 @@ def test_bench_backend_all_json_and_plot(tiny_scan: Path, tmp_path: Path) -> Non
     assert proc.returncode == 0, proc.stderr[-3000:]
     doc = json.loads(proc.stdout)
     assert doc["schema"] == "lidarseg.bench/1"
+    assert doc["settings"]["interleaved"] and not doc["settings"]["isolated"]
     assert doc["model"]["parameters"] == 5_435_235
     assert doc["scan"]["voxels"] > 500
     rows = {(r["backend"], r["precision"]): r for r in doc["results"]}
@@ -79,6 +82,34 @@ def test_bench_backend_all_json_and_plot(tiny_scan: Path, tmp_path: Path) -> Non
 
     with Image.open(png) as img:
         assert img.size[0] >= 400 and img.size[1] >= 200
+
+
+def test_bench_backend_runs_each_backend_and_precision_in_its_own_process(tiny_scan: Path) -> None:
+    """The default: one ``bench.alone`` process per row, parity across processes, one floor per precision."""
+    backends = ["-b", "native"] + (["-b", "spconv"] if importlib.util.find_spec("spconv") is not None else [])
+    args = ["--model", "minkunet-18-w16", "--scan", str(tiny_scan), "--voxel-size", "0.4", *backends]
+    proc = run_cli("bench-backend", *args, "--amp", "--repeats", "2", "--warmup", "0", "--json", timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    doc = json.loads(proc.stdout)
+    assert doc["settings"]["isolated"] and not doc["settings"]["interleaved"]
+    assert "own process" in proc.stderr and "native amp-bfloat16: train run 2/2" in proc.stderr  # child progress
+    rows = {(r["backend"], r["precision"]): r for r in doc["results"]}
+    native, bf16 = rows[("native", "float32")], rows[("native", "amp-bfloat16")]
+    assert native["parity"]["max_abs"] == 0.0  # the same seeded weights in every process
+    assert 0.0 < bf16["parity"]["max_rel"] < 0.1
+    for row in (native, bf16):
+        assert row["train"]["runs"] == 2 and row["infer"]["runs"] == 2
+        assert row["train"]["kernel_s_median"] >= 0 and row["memory"]["train"]["peak_mb"] > 50
+        own = row["matmul_ceiling_gflops"]  # each process measured its own ceiling ...
+        used = doc["matmul_ceiling_gflops"][row["precision"].removeprefix("amp-")]["used"]
+        assert 0 < max(own["before"], own["after"]) <= used  # ... and the floor uses the run's highest
+        assert row["floor"]["ceiling_gflops"] == used
+        assert row["floor"]["train_fraction"] == pytest.approx(row["floor"]["train_floor_s"] / row["train"]["median_s"])
+    if importlib.util.find_spec("spconv") is not None:
+        sp = rows[("spconv", "float32")]
+        assert sp["available"] and sp["parity"]["max_rel"] <= 1e-4
+        assert sp["native_fp32_speedup_over_this"]["train"] > 0
+        assert not rows[("spconv", "amp-bfloat16")]["available"]
 
 
 def test_bench_backend_table_and_ops_mode(tiny_scan: Path) -> None:
