@@ -103,9 +103,12 @@ def threads_per_rank(
         env["OMP_NUM_THREADS"] = str(omp)
     root.mkdir(parents=True, exist_ok=True)
     work = root / "work"
-    # one step on coarse voxels: these runs only check the recorded thread counts, so the step is kept cheap
-    # (an oversubscribed rank, as with OMP_NUM_THREADS above the cores per rank, is slow on a 0.4 m grid)
-    short = ["--set", "train.iterations=1", "--set", "train.val_interval=1", "--set", "dataset.voxel_size=2.0"]
+    # one step of the example plugin's tiny sparse net on coarse voxels: these runs only check the recorded thread
+    # counts, so the run is kept cheap (an oversubscribed rank, as with OMP_NUM_THREADS above the cores per rank,
+    # is slow on a 0.4 m grid, and the preset's MinkUNet writes two 65 MB checkpoints per run)
+    tiny_net = ["model.family=tinyvoxel", "model.variant=base", "model.options={}"]
+    sets = ["train.iterations=1", "train.val_interval=1", "dataset.voxel_size=2.0", *tiny_net]
+    short = [a for s in sets for a in ("--set", s)]
     launcher = ["--nproc", str(nproc)] if nproc > 1 else []
     cmd = [sys.executable, "-m", "lidarseg_cli", *tiny_run(data), *short, *launcher, *extra, "-w", str(work)]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=120, cwd=root, env=env)
