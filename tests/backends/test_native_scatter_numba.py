@@ -29,11 +29,9 @@ def test_equals_index_add_bit_for_bit(dtype: torch.dtype, cols: int, threads: in
     try:
         got = base.clone()
         scatter_numba.index_add_rows(got, index, src)
-        reused = base.clone()  # with a reused float32 accumulator holding stale values
-        scatter_numba.index_add_rows(reused, index, src, torch.full((rows, cols), 7.0))
     finally:
         torch.set_num_threads(previous)
-    assert torch.equal(got, expect) and torch.equal(reused, expect)
+    assert torch.equal(got, expect)
 
 
 def test_non_finite_values_and_a_strided_output_follow_index_add() -> None:

@@ -26,29 +26,24 @@ class Workspace:
 
     The forward and the backward share the slots ``"in"`` (``C_in`` wide) and ``"out"`` (``C_out``
     wide), so one model needs two buffers per dtype whatever its depth, and their pages stay
-    mapped; the compiled bfloat16 scatter adds a float32 ``"acc"`` slot for its accumulator.
-    ``tag``/``holds`` let the backward skip re-gathering the inputs the forward left in ``"in"``
-    when no other convolution ran in between (e.g. the last layer of a network).
+    mapped. ``tag``/``holds`` let the backward skip re-gathering the inputs the forward left in
+    ``"in"`` when no other convolution ran in between (e.g. the last layer of a network).
     """
 
     def __init__(self) -> None:
         self._buffers: dict[tuple[str, torch.dtype, torch.device], torch.Tensor] = {}
         self._tags: dict[tuple[str, torch.dtype, torch.device], tuple[Any, ...]] = {}
 
-    def get(
-        self, slot: str, rows: int, cols: int, like: torch.Tensor, dtype: torch.dtype | None = None
-    ) -> torch.Tensor:
-        """A ``[rows, cols]`` view of slot ``slot`` on ``like``'s device, of ``like``'s dtype or ``dtype``."""
+    def get(self, slot: str, rows: int, cols: int, like: torch.Tensor) -> torch.Tensor:
         need = rows * cols
-        dtype = dtype or like.dtype
-        key = (slot, dtype, like.device)
+        key = (slot, like.dtype, like.device)
         self._tags.pop(key, None)  # whoever asks for a slot overwrites it
         buf = self._buffers.get(key)
         if buf is None or buf.numel() < need:
             # A normal tensor even under inference_mode: an inference tensor could not be written
             # later outside it (evaluation, then training or TTA, in one process).
             with torch.inference_mode(False):
-                buf = torch.empty(need + need // 4 + 1024, dtype=dtype, device=like.device)
+                buf = torch.empty(need + need // 4 + 1024, dtype=like.dtype, device=like.device)
             self._buffers[key] = buf
         return buf[:need].view(rows, cols)
 
@@ -168,8 +163,7 @@ def _gather(src: torch.Tensor, index: torch.Tensor, out: torch.Tensor, lay: Layo
 
 def _scatter(out: torch.Tensor, index: torch.Tensor, src: torch.Tensor, lay: Layout, deterministic: bool) -> None:
     if scatter_numba.wanted(out, src):  # deterministic by construction, and index_add_'s result bit for bit
-        acc = None if out.dtype == torch.float32 else WORKSPACE.get("acc", *out.shape, out, dtype=torch.float32)
-        scatter_numba.index_add_rows(out, index, src, acc)
+        scatter_numba.index_add_rows(out, index, src)
         return
     if deterministic:
         for _, start, count in lay.segments:

@@ -97,14 +97,8 @@ def _bands(cols: int, threads: int) -> np.ndarray:
     return np.asarray(cuts, dtype=np.int64)
 
 
-def index_add_rows(
-    out: torch.Tensor, index: torch.Tensor, src: torch.Tensor, scratch: torch.Tensor | None = None
-) -> None:
-    """``out.index_add_(0, index, src)`` on CPU float32 or bfloat16, compiled; same result bit for bit.
-
-    ``scratch``: a float32 tensor of ``out``'s shape for the bfloat16 accumulator (a reused buffer
-    saves allocating, and on some VMs page-faulting, one per call); allocated when not given.
-    """
+def index_add_rows(out: torch.Tensor, index: torch.Tensor, src: torch.Tensor) -> None:
+    """``out.index_add_(0, index, src)`` on CPU float32 or bfloat16, compiled; same result bit for bit."""
     kernels = _kernels()
     if kernels is None:
         raise RuntimeError("numba is not usable here: use torch's index_add_")
@@ -120,11 +114,7 @@ def index_add_rows(
         if target is not out:
             out.copy_(target)
         return
-    if scratch is None:
-        acc = out.float()  # torch's bfloat16 index_add_ accumulates in float32 too, rounding once at the end
-    else:
-        acc = scratch
-        acc.copy_(out)
+    acc = out.float()  # torch's bfloat16 index_add_ accumulates in float32 too, rounding once at the end
     bits = src.contiguous().view(torch.int16).numpy().view(np.uint16)
     kernels["bfloat16"](acc.numpy(), idx, bits, bands)
     out.copy_(acc)
