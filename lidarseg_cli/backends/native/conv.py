@@ -4,8 +4,7 @@ Forward: ``Y = X[centre-identity] @ W_c + scatter_out(Σ_k X[in_k] @ W_k)``.
 Backward: ``dX = dY @ W_cᵀ + scatter_in(Σ_k dY[out_k] @ W_kᵀ)``, ``dW_k = X[in_k]ᵀ @ dY[out_k]``.
 All pairs of a map are gathered in one ``index_select`` into a reused workspace, multiplied offset
 by offset into a second workspace with ``torch.mm(..., out=...)`` and scattered with one
-``index_add_`` (or its compiled equivalent, :mod:`~lidarseg_cli.backends.native.scatter_numba`, with
-the ``fast`` extra); the workspaces persist across calls so large buffers are not page-faulted in again
+``index_add_``; the workspaces persist across calls so large buffers are not page-faulted in again
 for every layer (SPEC §8). In deterministic mode the scatter runs segment by segment: indices are
 unique within a segment, so no two writes to a row ever race, on CPU or CUDA.
 """
@@ -17,7 +16,6 @@ from typing import Any
 
 import torch
 
-from lidarseg_cli.backends.native import scatter_numba
 from lidarseg_cli.backends.native.kernel_map import KernelMap
 
 
@@ -162,9 +160,6 @@ def _gather(src: torch.Tensor, index: torch.Tensor, out: torch.Tensor, lay: Layo
 
 
 def _scatter(out: torch.Tensor, index: torch.Tensor, src: torch.Tensor, lay: Layout, deterministic: bool) -> None:
-    if scatter_numba.wanted(out, src):  # deterministic by construction, and index_add_'s result bit for bit
-        scatter_numba.index_add_rows(out, index, src)
-        return
     if deterministic:
         for _, start, count in lay.segments:
             out.index_add_(0, index[start : start + count], src[start : start + count])

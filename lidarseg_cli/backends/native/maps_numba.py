@@ -17,14 +17,13 @@ The walk runs on one thread and releases the GIL.
 from __future__ import annotations
 
 import os
+import warnings
 from collections.abc import Callable
 from functools import lru_cache
 from typing import Any
 
 import numpy as np
 import torch
-
-from lidarseg_cli.backends.native.numba_support import jit, numba_module
 
 MIN_SITES = 16_384
 """Below this many sites the torch builder is as fast as the numba one plus its call overhead."""
@@ -43,8 +42,12 @@ def wanted(n_sites: int, device: torch.device) -> bool:
 
 @lru_cache(maxsize=1)
 def _kernel() -> Callable[..., Any] | None:
-    """The compiled merge join, or ``None`` where numba is not usable (:func:`numba_module`)."""
-    if numba_module() is None:
+    """The compiled merge join, or ``None``: numba not installed, or installed but unusable (one warning)."""
+    try:
+        import numba
+    except Exception as exc:  # not installed (silently), or e.g. a numba too old for the installed numpy
+        if not (isinstance(exc, ModuleNotFoundError) and exc.name == "numba"):
+            warnings.warn(f"numba is installed but cannot be imported ({exc}); kernel maps use torch", stacklevel=3)
         return None
 
     def merge_pairs(
@@ -85,7 +88,10 @@ def _kernel() -> Callable[..., Any] | None:
             at += c
         return src, dst, counts
 
-    return jit(merge_pairs)
+    try:
+        return numba.njit(cache=True, nogil=True)(merge_pairs)  # type: ignore[no-any-return]
+    except RuntimeError:  # no writable cache location (read-only install, no home): compile per process
+        return numba.njit(nogil=True)(merge_pairs)  # type: ignore[no-any-return]
 
 
 def half_pairs(
