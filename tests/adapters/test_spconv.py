@@ -31,6 +31,9 @@ def test_op_parity_with_native_on_real_scan(points, case):
     assert_op_parity(SpconvBackend(), points, OP_CASES[case])
 
 
+RACE_TRIES = 60
+
+
 def test_scatter_race_raw_spconv_wrong_at_two_threads_adapter_right(points):
     """spconv's raw CPU conv at 2 threads corrupts rows; the adapter (pinned to 1 thread) does not."""
     coords = voxelize(points, 0.05).coords
@@ -48,7 +51,10 @@ def test_scatter_race_raw_spconv_wrong_at_two_threads_adapter_right(points):
     filt = to_spconv_weight(weight, (3, 3, 3))
     worst_bad_rows = 0
     try:
-        for _ in range(5):  # a race: a few tries make a clean run at 2 threads vanishingly unlikely
+        # A race needs both OpenMP threads on a core at once: on a quiet machine one try shows it,
+        # with another 2-thread torch job on the 2 cores 5 tries missed it 3 times in 8; the loop
+        # stops at the first corrupt result, so the extra tries cost only when the race hides.
+        for _ in range(RACE_TRIES):
             set_threads(lib.openmp, 2)
             raw = lib.ops.indice_conv(feats, filt, plan.pairs, counts, coords.shape[0], False, True)
             worst_bad_rows = max(worst_bad_rows, int(((raw - ref).abs().amax(1) > 1e-3).sum()))
