@@ -26,6 +26,8 @@ import io
 import os
 import pickle
 import random
+import secrets
+import shutil
 import struct
 import tempfile
 from dataclasses import dataclass, field
@@ -81,6 +83,29 @@ def save_checkpoint(payload: dict[str, Any], path: Path | str) -> str:
         raise
     _fsync_dir(path.parent)
     return hashlib.sha256(data + trailer).hexdigest()
+
+
+def duplicate_checkpoint(src: Path | str, dst: Path | str) -> None:
+    """Make ``dst`` the same checkpoint file as ``src``, atomically, without serialising it again.
+
+    A hard link where the filesystem has them (the two names share the bytes until either is
+    written again: every write replaces a name with a new file, never the bytes of the old one),
+    otherwise a copy; either way through a temporary name ``os.replace``-d over ``dst``.
+    """
+    src, dst = Path(src), Path(dst)
+    tmp = dst.parent / f".{dst.name}.{os.getpid()}.{secrets.token_hex(4)}.tmp"
+    try:
+        try:
+            os.link(src, tmp)
+        except OSError:  # no hard links here (e.g. FAT, some network filesystems): copy the bytes
+            shutil.copyfile(src, tmp)
+            with open(tmp, "rb+") as f:
+                os.fsync(f.fileno())
+        os.replace(tmp, dst)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    _fsync_dir(dst.parent)
 
 
 def file_sha256(path: Path | str) -> str:

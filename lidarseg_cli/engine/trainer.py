@@ -287,12 +287,20 @@ class Trainer:
         """Write the run's checkpoint ``name`` now (under DDP a collective; rank 0 writes)."""
         return self._write(name, self.checkpoint_record())
 
-    def _write(self, name: str, record: ckpt.CheckpointRecord | None) -> Path:
-        """Write ``record`` (``None`` on ranks other than 0, which write nothing) as ``name``."""
+    def _write(self, name: str, record: ckpt.CheckpointRecord | None, same_as: str | None = None) -> Path:
+        """Write ``record`` (``None`` on ranks other than 0, which write nothing) as ``name``.
+
+        ``same_as``: the checkpoint of that name was just written from this very record, so
+        ``name`` becomes a copy of its file (a hard link where possible) instead of a second
+        serialisation.
+        """
         path = self.work_dir / name
         if record is not None:  # rank 0
             try:
-                ckpt.save(record, path)
+                if same_as is not None:
+                    ckpt.duplicate_checkpoint(self.work_dir / same_as, path)
+                else:
+                    ckpt.save(record, path)
             except OSError as exc:
                 raise DataError(
                     f"cannot write checkpoint {path}: {exc.strerror or exc}",
@@ -504,7 +512,7 @@ class Trainer:
         record = self.checkpoint_record()
         self._write(LAST, record)
         if improved:
-            self._write(BEST, record)
+            self._write(BEST, record, same_as=LAST)
         self._emit("validation")
         return metrics
 

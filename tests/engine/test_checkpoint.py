@@ -164,3 +164,41 @@ def test_configs_stored_before_the_aligned_grid_keep_the_scans_lowest_point() ->
     new = RunConfig().model_dump(mode="json")
     assert new["dataset"]["grid_align"] == GRID_ALIGN == 64
     assert upgrade_config(new) == new
+
+
+@pytest.mark.parametrize("links", [True, False])
+def test_a_duplicated_checkpoint_survives_the_next_write_of_its_source(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, links: bool
+) -> None:
+    """best.pt from last.pt without a second serialisation: a hard link (or a copy), never a shared future."""
+
+    def no_links(*args: object) -> None:
+        raise OSError("hard links are not supported here")
+
+    if not links:
+        monkeypatch.setattr(ckpt.os, "link", no_links)
+    last, best = tmp_path / "last.pt", tmp_path / "best.pt"
+    ckpt.save_checkpoint({"other": 0}, best)  # an older best is replaced, atomically
+    ckpt.save_checkpoint(_payload(), last)
+    ckpt.duplicate_checkpoint(last, best)
+    assert best.read_bytes() == last.read_bytes()
+    assert (os.stat(best).st_ino == os.stat(last).st_ino) is links
+    ckpt.save_checkpoint({"other": 2}, last)  # the next write of last.pt leaves best.pt as it was
+    assert ckpt.load_checkpoint(best)["state"]["step"] == 7 and ckpt.load_checkpoint(last)["other"] == 2
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["best.pt", "last.pt"]  # no temp file left behind
+
+
+def test_a_failed_duplicate_keeps_the_old_file(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    last, best = tmp_path / "last.pt", tmp_path / "best.pt"
+    ckpt.save_checkpoint({"other": 0}, best)
+    ckpt.save_checkpoint(_payload(), last)
+    before = best.read_bytes()
+
+    def boom(*args: object, **kwargs: object) -> None:
+        raise OSError("disk full")
+
+    monkeypatch.setattr(ckpt.os, "replace", boom)
+    with pytest.raises(OSError, match="disk full"):
+        ckpt.duplicate_checkpoint(last, best)
+    assert best.read_bytes() == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["best.pt", "last.pt"]
