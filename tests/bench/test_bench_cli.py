@@ -161,7 +161,7 @@ def test_unknown_backend_is_refused_cleanly(tiny_scan: Path) -> None:
 
 def test_bench_backend_on_a_nuscenes_model(tiny_scan: Path) -> None:
     """A 16-class model: the random timing labels follow the model's classes (was an IndexError)."""
-    args = ["--backend", "native", "--model", "minkunet-34-w32-nuscenes", "--scan", str(tiny_scan)]
+    args = ["--backend", "native", "--model", "minkunet-34-w32-nuscenes", "--scan", str(tiny_scan), "--interleave"]
     proc = run_cli("bench-backend", *args, "--voxel-size", "0.6", "--repeats", "1", "--warmup", "0", "--json")
     assert proc.returncode == 0, proc.stderr[-3000:]
     doc = json.loads(proc.stdout)

@@ -44,7 +44,7 @@ def _build_devkit_venv() -> tuple[Path | None, str]:
         subprocess.run([sys.executable, "-m", "venv", str(partial)], check=True, capture_output=True, timeout=300)
         py = _venv_python(partial)
         proc = subprocess.run(
-            [str(py), "-m", "pip", "install", "-q", "--disable-pip-version-check", DEVKIT_SPEC],
+            [str(py), "-m", "pip", "install", "-q", "--disable-pip-version-check", "--no-compile", DEVKIT_SPEC],
             capture_output=True, text=True, timeout=1200,
         )  # fmt: skip
         if proc.returncode:
