@@ -6,15 +6,18 @@ every backend's run. Per backend and precision (float32, and bfloat16/float16 au
 native (max abs and relative error), training iterations/s (forward, loss, backward, AdamW step),
 inference scans/s and the peak memory (resident set size on CPU, read from ``/proc/self/status``
 after resetting the high-water mark; ``max_memory_allocated`` on CUDA). Timings are the median of
-``repeats`` runs after ``warmup`` with the inter-quartile spread, and the backends are *interleaved*
-(run 1 of every backend, then run 2, ...) so that load from other jobs hits all of them alike;
-precisions run one after the other, float32 first (:func:`precision_groups`).
+``repeats`` runs after ``warmup`` with the inter-quartile spread. By default every backend and
+precision runs in a process of its own (``python -m lidarseg_cli.bench.alone``), float32 first, as
+a training run does; with ``isolate=False`` all models share this process and their runs are
+*interleaved* (run 1 of every backend, then run 2, ...) so that load from other jobs hits all of them
+alike, precisions one after the other, float32 first (:func:`precision_groups`).
 
 The floor: the GEMM FLOPs of one forward are counted from this scan's kernel-map pairs
 (``2 × pairs × C_in × C_out`` per sparse conv, the centre identity included, plus the per-site
 linear layers); a training step is three times that (forward, input and weight gradients). The
 ``torch.mm`` ceiling of each precision is measured in the same run (before and after the timed
-runs, the higher counts), so ``floor_s = FLOPs / ceiling`` and ``fraction = floor_s / median``.
+runs, in every process when isolated; the highest counts), so ``floor_s = FLOPs / ceiling`` and
+``fraction = floor_s / median``.
 
 The voxel cap of training presets is not applied: every backend sees the same voxels.
 """
@@ -307,8 +310,6 @@ def benchmark_models(
     reference = reference.to(dev)
     hooks = capabilities_of(reference).require_voxel_profile(f"{model_info['family']} ({preset})")
     num_voxels = int(hooks.voxelize(batch).coords.shape[0])
-    flops = forward_gemm_flops(reference, batch)
-    ceiling_dtypes = ["float32"] + ([str(amp_dtype_of(dev)).removeprefix("torch.")] if amp else [])
 
     rows: list[dict[str, Any]] = []
     planned: list[_Planned] = []
@@ -333,14 +334,14 @@ def benchmark_models(
 
     settings = {"isolated": isolate, "interleaved": not isolate}
     if isolate:
-        del reference
-        ceilings = _run_isolated(planned, preset, scan, voxel_size, threads, repeats, warmup, dev, lr, say)
+        ceilings, counted = _run_isolated(planned, preset, scan, voxel_size, threads, repeats, warmup, dev, lr, say)
+        flops = counted if counted is not None else forward_gemm_flops(reference, batch)  # no process ran
         settings["precisions"] = "one process per backend and precision, float32 first"
     else:
+        flops = forward_gemm_flops(reference, batch)
         state = copy.deepcopy(reference.state_dict())
         ceilings = _run_interleaved(planned, state, batch, preset, voxel_size, repeats, warmup, dev, lr, say, registry)
         settings["precisions"] = "timed one after the other, float32 first"
-    ceilings = {d: v for d, v in ceilings.items() if d in ceiling_dtypes and v}
     ceiling = {d: max(v) for d, v in ceilings.items()}
     for row in rows:
         if "train" in row:
@@ -479,11 +480,16 @@ def _run_isolated(
     dev: torch.device,
     lr: float,
     say: Callable[[str], None],
-) -> dict[str, list[float]]:
-    """Every (backend, precision) in a child process (``bench.alone``); fills the rows, returns the ceilings."""
+) -> tuple[dict[str, list[float]], dict[str, int] | None]:
+    """Every (backend, precision) in a child process (``bench.alone``); fills the rows.
+
+    Returns the ceilings the processes measured and the GEMM FLOPs they counted (every process
+    counts the same native kernel-map pairs of the same scan; ``None`` when none ran).
+    """
     from lidarseg_cli.bench.alone import PROGRESS_PREFIX
 
     ceilings: dict[str, list[float]] = {}
+    flops: dict[str, int] | None = None
     native_logits: torch.Tensor | None = None
     order = sorted(planned, key=lambda p: p.dtype is not None)  # float32 first, backends' order kept
     with tempfile.TemporaryDirectory(prefix="lidarseg-bench-") as tmp:
@@ -513,6 +519,7 @@ def _run_isolated(
                 row.update(available=False, reason=f"its benchmark process ended with {how}: {last}")
                 continue
             doc = json.loads(out.read_text())
+            flops = flops or doc["gemm_flops"]
             logits = torch.load(logits_path, weights_only=True)
             if name == "native" and plan.dtype is None:
                 native_logits = logits
@@ -524,7 +531,7 @@ def _run_isolated(
             ceilings.setdefault(dtype_name, []).extend(
                 [doc["matmul_ceiling_gflops"]["before"], doc["matmul_ceiling_gflops"]["after"]]
             )
-    return ceilings
+    return ceilings, flops
 
 
 # -- presentation ------------------------------------------------------------------------------

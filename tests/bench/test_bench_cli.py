@@ -104,6 +104,8 @@ def test_bench_backend_runs_each_backend_and_precision_in_its_own_process(tiny_s
         used = doc["matmul_ceiling_gflops"][row["precision"].removeprefix("amp-")]["used"]
         assert 0 < max(own["before"], own["after"]) <= used  # ... and the floor uses the run's highest
         assert row["floor"]["ceiling_gflops"] == used
+        assert doc["gemm_flops"]["train_gflop"] > 0  # counted by the processes
+        assert row["floor"]["train_gflop"] == pytest.approx(doc["gemm_flops"]["train_gflop"])
         assert row["floor"]["train_fraction"] == pytest.approx(row["floor"]["train_floor_s"] / row["train"]["median_s"])
     if importlib.util.find_spec("spconv") is not None:
         sp = rows[("spconv", "float32")]
