@@ -78,6 +78,10 @@ class NativeBackend(BackendBase, PointOpsMixin):
                 self.stats["maps_reused"] += 1
             x.cache.coords.setdefault(out_stride, km.out_coords)
             return km, km.out_coords, out_stride
+        up = cache.get(("up-adjoint", id(x.coords), kernel, stride, padding))
+        if up is not None and up.in_coords is x.coords:  # kept: its layouts and CSR indices with it
+            self.stats["maps_reused"] += 1
+            return up, up.out_coords, out_stride
         km = cache.get(("up", id(x.coords), kernel, stride, padding))
         if km is None or km.out_coords is not x.coords:
             fine = self.finer_coords(x, out_stride)
@@ -89,6 +93,7 @@ class NativeBackend(BackendBase, PointOpsMixin):
         else:
             self.stats["maps_reused"] += 1
         up = km.transposed()
+        cache[("up-adjoint", id(x.coords), kernel, stride, padding)] = up
         return up, up.out_coords, out_stride
 
 

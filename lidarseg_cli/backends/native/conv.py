@@ -3,19 +3,23 @@
 Forward: ``Y = X[centre-identity] @ W_c + scatter_out(Σ_k X[in_k] @ W_k)``.
 Backward: ``dX = dY @ W_cᵀ + scatter_in(Σ_k dY[out_k] @ W_kᵀ)``, ``dW_k = X[in_k]ᵀ @ dY[out_k]``.
 All pairs of a map are gathered in one ``index_select`` into a reused workspace, multiplied offset
-by offset into a second workspace with ``torch.mm(..., out=...)`` and scattered with one
-``index_add_``; the workspaces persist across calls so large buffers are not page-faulted in again
-for every layer (SPEC §8). In deterministic mode the scatter runs segment by segment: indices are
-unique within a segment, so no two writes to a row ever race, on CPU or CUDA.
+by offset into a second workspace with ``torch.mm(..., out=...)`` and scattered in one call; the
+workspaces persist across calls so large buffers are not page-faulted in again for every layer
+(SPEC §8). On CPU with numba installed the scatter sums each output row through the map's CSR
+index, sorted once per map (:mod:`~lidarseg_cli.backends.native.scatter_numba`), otherwise it is
+one ``index_add_``, which sorts its index on every call. In deterministic mode without numba the
+scatter runs segment by segment: indices are unique within a segment, so no two writes to a row
+ever race, on CPU or CUDA.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-from typing import Any
+from dataclasses import dataclass, field
+from typing import Any, Literal
 
 import torch
 
+from lidarseg_cli.backends.native import scatter_numba
 from lidarseg_cli.backends.native.kernel_map import KernelMap
 
 
@@ -74,6 +78,10 @@ class Workspace:
 WORKSPACE = Workspace()
 
 
+Side = Literal["in", "out"]
+"""Which sites a scatter writes: the map's outputs (forward) or its inputs (``dX`` of the backward)."""
+
+
 @dataclass(frozen=True)
 class Layout:
     """Where the pairs of a map sit in the workspaces: one row per pair, segment by segment.
@@ -90,7 +98,18 @@ class Layout:
     out_idx: torch.Tensor
     segments: tuple[tuple[int, int, int], ...]
     rows: int
+    n_in: int
+    n_out: int
     pad_rows: torch.Tensor | None = None
+    _csr: dict[str, scatter_numba.Csr] = field(default_factory=dict, compare=False, repr=False)
+
+    def csr(self, side: Side) -> scatter_numba.Csr:
+        """The CSR index of the scatter onto the ``side`` sites, built on first use (one sort per map)."""
+        cached = self._csr.get(side)
+        if cached is None:
+            index, rows = (self.out_idx, self.n_out) if side == "out" else (self.in_idx, self.n_in)
+            cached = self._csr[side] = scatter_numba.build_csr(index, rows)
+        return cached
 
 
 ROW_STEPS_PER_OCTAVE = 8
@@ -119,7 +138,7 @@ def layout(km: KernelMap, like: torch.Tensor) -> Layout:
         return cached  # type: ignore[no-any-return]
     pairs = int(km.in_idx.numel())
     if not padded:
-        lay = Layout(km.in_idx, km.out_idx, km.segments, pairs)
+        lay = Layout(km.in_idx, km.out_idx, km.segments, pairs, km.n_in, km.n_out)
     else:
         device = km.in_idx.device
         segments, shifts, counts, pad_starts, pad_counts = [], [], [], [], []
@@ -148,7 +167,7 @@ def layout(km: KernelMap, like: torch.Tensor) -> Layout:
         first = torch.repeat_interleave(torch.tensor(pad_starts, device=device), lengths, output_size=n_pad)
         before = torch.repeat_interleave(torch.cumsum(lengths, 0) - lengths, lengths, output_size=n_pad)
         pad_rows = first + torch.arange(n_pad, device=device) - before
-        lay = Layout(in_idx, out_idx, tuple(segments), total, pad_rows)
+        lay = Layout(in_idx, out_idx, tuple(segments), total, km.n_in, km.n_out, pad_rows)
     km.derived[("layout", padded)] = lay
     return lay
 
@@ -159,7 +178,17 @@ def _gather(src: torch.Tensor, index: torch.Tensor, out: torch.Tensor, lay: Layo
         out.index_fill_(0, lay.pad_rows, 0)
 
 
-def _scatter(out: torch.Tensor, index: torch.Tensor, src: torch.Tensor, lay: Layout, deterministic: bool) -> None:
+def _scatter(out: torch.Tensor, side: Side, src: torch.Tensor, lay: Layout, deterministic: bool) -> None:
+    """``out[index[p]] += src[p]`` for the ``side`` index of ``lay``.
+
+    Through the map's CSR index with numba where installed (no sort per call; bitwise equal to
+    ``index_add_`` and deterministic), else one ``index_add_``, or segment by segment when
+    ``deterministic`` (no two writes to a row race within a segment).
+    """
+    if scatter_numba.wanted(out, src):
+        scatter_numba.scatter_add(out, src, lay.csr(side))
+        return
+    index = lay.out_idx if side == "out" else lay.in_idx
     if deterministic:
         for _, start, count in lay.segments:
             out.index_add_(0, index[start : start + count], src[start : start + count])
@@ -184,7 +213,7 @@ def conv_forward(feats: torch.Tensor, weight: torch.Tensor, km: KernelMap, deter
         prod = WORKSPACE.get("out", lay.rows, cout, feats)
         for k, start, count in lay.segments:
             torch.mm(gathered[start : start + count], weight[k], out=prod[start : start + count])
-        _scatter(out, lay.out_idx, prod, lay, deterministic)
+        _scatter(out, "out", prod, lay, deterministic)
         if not feats.is_inference():  # inference tensors have no version counter, and no backward follows
             WORKSPACE.tag("in", feats, km, feats)
     return out
@@ -241,7 +270,7 @@ def conv_backward(
             if need_x:  # overwrite the gathered inputs of this segment, no longer needed
                 torch.mm(g_out[rows], weight[k].t(), out=g_in[rows])
         if dx is not None:
-            _scatter(dx, lay.in_idx, g_in, lay, deterministic)
+            _scatter(dx, "in", g_in, lay, deterministic)
     return dx, dw
 
 

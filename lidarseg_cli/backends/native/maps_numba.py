@@ -17,13 +17,14 @@ The walk runs on one thread and releases the GIL.
 from __future__ import annotations
 
 import os
-import warnings
 from collections.abc import Callable
 from functools import lru_cache
 from typing import Any
 
 import numpy as np
 import torch
+
+from lidarseg_cli.backends.native.numba_support import compile_cached, import_numba
 
 MIN_SITES = 16_384
 """Below this many sites the torch builder is as fast as the numba one plus its call overhead."""
@@ -43,11 +44,8 @@ def wanted(n_sites: int, device: torch.device) -> bool:
 @lru_cache(maxsize=1)
 def _kernel() -> Callable[..., Any] | None:
     """The compiled merge join, or ``None``: numba not installed, or installed but unusable (one warning)."""
-    try:
-        import numba
-    except Exception as exc:  # not installed (silently), or e.g. a numba too old for the installed numpy
-        if not (isinstance(exc, ModuleNotFoundError) and exc.name == "numba"):
-            warnings.warn(f"numba is installed but cannot be imported ({exc}); kernel maps use torch", stacklevel=3)
+    numba = import_numba()
+    if numba is None:
         return None
 
     def merge_pairs(
@@ -88,10 +86,7 @@ def _kernel() -> Callable[..., Any] | None:
             at += c
         return src, dst, counts
 
-    try:
-        return numba.njit(cache=True, nogil=True)(merge_pairs)  # type: ignore[no-any-return]
-    except RuntimeError:  # no writable cache location (read-only install, no home): compile per process
-        return numba.njit(nogil=True)(merge_pairs)  # type: ignore[no-any-return]
+    return compile_cached(numba, merge_pairs, nogil=True)
 
 
 def half_pairs(
