@@ -43,6 +43,7 @@ from lidarseg_cli.bench.models import (
     summarize_times,
 )
 from lidarseg_cli.bench.ops import cpu_model, matmul_ceiling, sync_of
+from lidarseg_cli.engine.optim import adamw
 from lidarseg_cli.models.api import capabilities_of
 from lidarseg_cli.plugins import PluginRegistry
 
@@ -92,7 +93,7 @@ def run(
     precision = "float32" if dtype is None else str(dtype).removeprefix("torch.")
     say("matmul ceiling (before)")
     ceilings = [matmul_ceiling(getattr(torch, precision), dev)]
-    runner = Runner(backend, sparse_backend, model, torch.optim.AdamW(model.parameters(), lr=lr), dtype, dev)
+    runner = Runner(backend, sparse_backend, model, adamw(model.parameters(), lr=lr), dtype, dev)
     say("parity logits")
     first = runner.infer_step(batch).float()
     sync()

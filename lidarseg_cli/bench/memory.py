@@ -109,7 +109,9 @@ def run_case(args: argparse.Namespace) -> dict[str, Any]:
     started = time.perf_counter()
     if args.case == "train":
         model.train()
-        optimizer = torch.optim.AdamW(model.parameters(), lr=1e-3)
+        from lidarseg_cli.engine.optim import adamw
+
+        optimizer = adamw(model.parameters(), lr=1e-3)
         loss = model.training_loss(batch)
         loss.backward()
         optimizer.step()

@@ -44,6 +44,7 @@ import numpy as np
 import torch
 
 from lidarseg_cli.bench.ops import cpu_model, matmul_ceiling, sync_of
+from lidarseg_cli.engine.optim import adamw
 from lidarseg_cli.models.api import capabilities_of
 from lidarseg_cli.models.losses import supervised_loss
 from lidarseg_cli.plugins import PluginRegistry
@@ -366,7 +367,7 @@ def benchmark_models(
             "warmup": warmup,
             "amp": amp,
             "device": str(dev),
-            "optimizer": f"AdamW(lr={lr})",
+            "optimizer": f"AdamW(lr={lr}, fused where supported)",
             "voxel_cap": None,
             **settings,
         },
@@ -425,7 +426,7 @@ def _run_interleaved(
         row, name = plan.row, plan.row["backend"]
         model = build_bench_model(preset, voxel_size, backend=plan.backend, registry=registry)[0].to(dev)
         model.load_state_dict(state)
-        runner = Runner(name, plan.backend, model, torch.optim.AdamW(model.parameters(), lr=lr), plan.dtype, dev)
+        runner = Runner(name, plan.backend, model, adamw(model.parameters(), lr=lr), plan.dtype, dev)
         say(f"{name} {row['precision']}: parity")
         try:
             logits = runner.infer_step(batch).float()

@@ -40,6 +40,7 @@ from lidarseg_cli.engine import distributed
 from lidarseg_cli.engine.distributed import SINGLE, DistContext
 from lidarseg_cli.engine.evaluation import autocast, confusion_over, reduce_confusion
 from lidarseg_cli.engine.loader import TrainLoader, eval_loader, rank_seed, rank_shard
+from lidarseg_cli.engine.optim import adamw
 from lidarseg_cli.engine.parts import RunParts
 from lidarseg_cli.errors import ConfigError, DataError, DistributedError, LidarsegError
 from lidarseg_cli.metrics.confusion import SegMetrics, compute_metrics
@@ -215,7 +216,7 @@ class Trainer:
         params = [p for p in self.model.parameters() if p.requires_grad]
         if t.optimizer == "sgd":
             return torch.optim.SGD(params, lr=t.lr, momentum=t.momentum, weight_decay=t.weight_decay)
-        return torch.optim.AdamW(params, lr=t.lr, betas=t.betas, weight_decay=t.weight_decay, eps=t.eps)
+        return adamw(params, lr=t.lr, betas=t.betas, weight_decay=t.weight_decay, eps=t.eps)
 
     def _scheduler(self) -> torch.optim.lr_scheduler.LRScheduler:
         t = self.config.train
