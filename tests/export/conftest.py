@@ -35,13 +35,16 @@ def torchless_venv(tmp_path_factory: pytest.TempPathFactory, lidarseg_wheel: Pat
     """The venv's ``bin`` folder (its ``python`` and ``lidarseg``)."""
     base = tmp_path_factory.mktemp("torchless")
     root = base / "venv"
-    _ok(sys.executable, "-m", "venv", root)
+    # --without-pip: nothing runs pip inside this venv; this interpreter's pip installs into it (``--python``),
+    # which saves the seconds of ensurepip
+    _ok(sys.executable, "-m", "venv", "--without-pip", root)
     python = root / "bin" / "python"
     env = {k: v for k, v in os.environ.items() if k not in ("VIRTUAL_ENV", "PYTHONPATH")}
     env.update(PIP_NO_INPUT="1", PIP_DISABLE_PIP_VERSION_CHECK="1")
+    pip = (sys.executable, "-m", "pip", "--python", python, "install", "-q", "--no-compile")
     # --no-compile: one process runs in this venv; it compiles only the modules it imports
-    _ok(python, "-m", "pip", "install", "-q", "--no-compile", *_requirements(), env=env)
-    _ok(python, "-m", "pip", "install", "-q", "--no-compile", "--no-deps", lidarseg_wheel, env=env)  # tests/conftest.py
+    _ok(*pip, *_requirements(), env=env)
+    _ok(*pip, "--no-deps", lidarseg_wheel, env=env)  # tests/conftest.py
     probe = subprocess.run([python, "-c", "import torch"], capture_output=True, text=True)
     assert probe.returncode != 0, "the torch-free venv must not have torch"
     return root / "bin"
