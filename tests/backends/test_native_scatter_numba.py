@@ -71,6 +71,22 @@ def test_thread_counts_and_repeats_give_the_same_bits() -> None:
     assert pairs.max() - pairs.min() <= 0.05 * pairs.sum()  # blocks of about equal work
 
 
+def test_torch_keeps_its_thread_count(tmp_path) -> None:
+    """numba's OpenMP pool starts with every core; a one-thread process (a DDP rank) must stay at one."""
+    import subprocess
+    import sys
+
+    code = (
+        "import torch; torch.set_num_threads(1)\n"
+        "from lidarseg_cli.backends.native import scatter_numba as sn\n"
+        "i = torch.randint(0, 900, (sn.MIN_ROWS,)); s = torch.randn(sn.MIN_ROWS, 4); o = torch.zeros(900, 4)\n"
+        "sn.scatter_add(o, s, sn.build_csr(i, 900)); print(torch.get_num_threads())\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, cwd=tmp_path)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.strip() == "1"
+
+
 def test_wanted_only_where_the_kernel_applies(monkeypatch: pytest.MonkeyPatch) -> None:
     big = scatter_numba.MIN_ROWS
     f32 = torch.zeros(10, 4), torch.zeros(big, 4)

@@ -98,10 +98,15 @@ def scatter_add(out: torch.Tensor, src: torch.Tensor, csr: Csr) -> None:
         o = out.detach().view(torch.int16).numpy().view(np.uint16)
         s = src.detach().view(torch.int16).numpy().view(np.uint16)
     numba = import_numba()
+    threads = torch.get_num_threads()
     with _STATE.lock:
-        numba.set_num_threads(max(1, min(torch.get_num_threads(), numba.config.NUMBA_NUM_THREADS)))
+        numba.set_num_threads(max(1, min(threads, numba.config.NUMBA_NUM_THREADS)))
         _STATE.launched = True
         kernel(o, s, csr.crow, csr.perm, csr.bounds(CHUNKS))
+    if torch.get_num_threads() != threads:
+        # numba's OpenMP pool, started on the first call, sets the OpenMP thread count that torch
+        # reads too (to every core): put torch's back, or a one-thread DDP rank would run on two
+        torch.set_num_threads(threads)
 
 
 class _State:
