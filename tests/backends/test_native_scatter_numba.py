@@ -71,6 +71,21 @@ def test_thread_counts_and_repeats_give_the_same_bits() -> None:
     assert pairs.max() - pairs.min() <= 0.05 * pairs.sum()  # blocks of about equal work
 
 
+def test_a_numba_that_cannot_compile_the_kernels_falls_back_with_one_warning(monkeypatch: pytest.MonkeyPatch) -> None:
+    import sys
+
+    monkeypatch.setitem(sys.modules, "lidarseg_cli.backends.native.scatter_kernels", None)  # import fails
+    scatter_numba._kernels.cache_clear()
+    try:
+        with pytest.warns(UserWarning, match="cannot compile the native scatter"):
+            assert not scatter_numba.wanted(torch.zeros(10, 4), torch.zeros(scatter_numba.MIN_ROWS, 4))
+        assert not scatter_numba.wanted(torch.zeros(10, 4), torch.zeros(scatter_numba.MIN_ROWS, 4))  # no new warning
+    finally:
+        monkeypatch.undo()
+        scatter_numba._kernels.cache_clear()
+    assert scatter_numba.wanted(torch.zeros(10, 4), torch.zeros(scatter_numba.MIN_ROWS, 4))
+
+
 def test_torch_keeps_its_thread_count(tmp_path) -> None:
     """numba's OpenMP pool starts with every core; a one-thread process (a DDP rank) must stay at one."""
     import subprocess

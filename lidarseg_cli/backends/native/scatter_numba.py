@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import os
 import threading
+import warnings
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from functools import lru_cache
@@ -97,12 +98,17 @@ def scatter_add(out: torch.Tensor, src: torch.Tensor, csr: Csr) -> None:
         kernel = kernels["bfloat16"]
         o = out.detach().view(torch.int16).numpy().view(np.uint16)
         s = src.detach().view(torch.int16).numpy().view(np.uint16)
+    _launch(kernel, o, s, csr.crow, csr.perm, csr.bounds(CHUNKS))
+
+
+def _launch(kernel: Callable[..., Any], *args: np.ndarray) -> None:
+    """One parallel numba call at torch's thread count, under the lock, torch's count kept."""
     numba = import_numba()
     threads = torch.get_num_threads()
     with _STATE.lock:
         numba.set_num_threads(max(1, min(threads, numba.config.NUMBA_NUM_THREADS)))
         _STATE.launched = True
-        kernel(o, s, csr.crow, csr.perm, csr.bounds(CHUNKS))
+        kernel(*args)
     if torch.get_num_threads() != threads:
         # numba's OpenMP pool, started on the first call, sets the OpenMP thread count that torch
         # reads too (to every core): put torch's back, or a one-thread DDP rank would run on two
@@ -131,6 +137,15 @@ def _kernels() -> dict[str, Callable[..., Any]] | None:
     """The compiled float32 and bfloat16 row sums, or ``None`` without a usable numba."""
     if import_numba() is None:
         return None
-    from lidarseg_cli.backends.native import scatter_kernels  # needs numba
+    try:
+        from lidarseg_cli.backends.native import scatter_kernels  # needs numba
 
-    return {"float32": scatter_kernels.blocks_float32, "bfloat16": scatter_kernels.blocks_bfloat16}
+        kernels = {"float32": scatter_kernels.blocks_float32, "bfloat16": scatter_kernels.blocks_bfloat16}
+        # compile (or load) both now on two rows, so that a numba that cannot falls back here, not mid-model
+        crow, perm, bounds = np.array([0, 1, 2]), np.array([1, 0]), np.array([0, 2])
+        _launch(kernels["float32"], np.zeros((2, 1), np.float32), np.ones((2, 1), np.float32), crow, perm, bounds)
+        _launch(kernels["bfloat16"], np.zeros((2, 1), np.uint16), np.ones((2, 1), np.uint16), crow, perm, bounds)
+    except Exception as exc:  # e.g. a numba or llvmlite too old for these kernels
+        warnings.warn(f"numba cannot compile the native scatter ({exc}); it uses index_add_", stacklevel=3)
+        return None
+    return kernels
