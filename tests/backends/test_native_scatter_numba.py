@@ -72,9 +72,12 @@ def test_thread_counts_and_repeats_give_the_same_bits() -> None:
 
 
 def test_a_numba_that_cannot_compile_the_kernels_falls_back_with_one_warning(monkeypatch: pytest.MonkeyPatch) -> None:
-    import sys
+    from lidarseg_cli.backends.native import scatter_kernels
 
-    monkeypatch.setitem(sys.modules, "lidarseg_cli.backends.native.scatter_kernels", None)  # import fails
+    def cannot_compile(*args: object) -> None:
+        raise TypeError("Failed in nopython mode pipeline (step: nopython frontend)")  # numba's typing error
+
+    monkeypatch.setattr(scatter_kernels, "blocks_float32", cannot_compile)  # numba compiles on the first call
     scatter_numba._kernels.cache_clear()
     try:
         with pytest.warns(UserWarning, match="cannot compile the native scatter"):
