@@ -126,15 +126,17 @@ def test_model_mismatch_is_a_data_error(tmp_path: Path) -> None:
         ckpt.load_state_dict_checked(torch.nn.Linear(3, 3), data.model.state_dict, path)
 
 
+def _disk_full(*args: object, **kwargs: object) -> None:
+    """Stands in for an ``os`` call of the checkpoint writer that fails."""
+    raise OSError("disk full")
+
+
 def test_a_failed_write_keeps_the_old_file(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     path = tmp_path / "last.pt"
     ckpt.save_checkpoint(_payload(), path)
     before = path.read_bytes()
 
-    def boom(*args: object, **kwargs: object) -> None:
-        raise OSError("disk full")
-
-    monkeypatch.setattr(ckpt.os, "fsync", boom)
+    monkeypatch.setattr(ckpt.os, "fsync", _disk_full)
     with pytest.raises(OSError, match="disk full"):
         ckpt.save_checkpoint({"other": 1}, path)
     assert path.read_bytes() == before
@@ -194,10 +196,7 @@ def test_a_failed_duplicate_keeps_the_old_file(tmp_path: Path, monkeypatch: pyte
     ckpt.save_checkpoint(_payload(), last)
     before = best.read_bytes()
 
-    def boom(*args: object, **kwargs: object) -> None:
-        raise OSError("disk full")
-
-    monkeypatch.setattr(ckpt.os, "replace", boom)
+    monkeypatch.setattr(ckpt.os, "replace", _disk_full)
     with pytest.raises(OSError, match="disk full"):
         ckpt.duplicate_checkpoint(last, best)
     assert best.read_bytes() == before
