@@ -216,10 +216,9 @@ SUBM = {"kernel_size": (3, 3, 3), "stride": (1, 1, 1), "padding": (0, 0, 0), "tr
 
 
 @pytest.mark.parametrize("dtype", [torch.float64, torch.float32, torch.bfloat16])
-def test_backward_reuses_the_forward_gather_only_while_it_is_valid(dtype):
-    """The backward takes the forward's gathered inputs when no conv ran in between, else re-gathers."""
-    from lidarseg_cli.backends.native.conv import WORKSPACE
-
+def test_backward_is_right_whatever_ran_in_the_shared_workspace_since_the_forward(dtype):
+    """Every conv shares the workspace buffers: another conv between a forward and its backward
+    (here a wider one, so the buffers also grow and move) must not change the gradients."""
     be, coords, feats = make_input(n=1500, extent=14, cin=5, seed=12)
     w = rand_weight((3, 3, 3), 5, 6) / 5
     g = torch.Generator().manual_seed(13)
@@ -233,23 +232,19 @@ def test_backward_reuses_the_forward_gather_only_while_it_is_valid(dtype):
         ws = w.to(dtype).requires_grad_()
         x = be.sparse_tensor(coords, fs)
         y = be.conv3d(x, ws, None, **SUBM)
-        assert WORKSPACE.holds("in", fs, y_map(be, x), fs)
-        if intervene:  # another conv overwrites the workspace: the backward must gather again
-            be.conv3d(be.sparse_tensor(coords, fs.detach() * 2), ws.detach(), None, **SUBM)
-            assert not WORKSPACE.holds("in", fs, y_map(be, x), fs)
+        if intervene:
+            wide = torch.randn(5, 40, generator=g, dtype=torch.float64).to(dtype)
+            be.conv3d(
+                be.sparse_tensor(coords, fs.detach() @ wide), rand_weight((3, 3, 3), 40, 40).to(dtype), None, **SUBM
+            )
         gs = torch.autograd.grad(y.feats, (fs, ws), upstream.to(dtype))
         torch.testing.assert_close(y.feats.double(), ref.detach(), rtol=tol, atol=tol * 10)
         for a, b in zip(gs, ref_grads, strict=True):
             assert float((a.double() - b).norm() / b.norm()) < tol
 
 
-def y_map(be: NativeBackend, x):
-    """The cached submanifold 3³ map of ``x``."""
-    return be.kernel_map(x, (3, 3, 3), (1, 1, 1), (0, 0, 0), False)[0]
-
-
-def test_deterministic_backward_with_gather_reuse_is_bitwise_stable():
-    """Reuse (forward → backward) and re-gather (an unrelated conv in between) agree bitwise."""
+def test_deterministic_backward_is_bitwise_stable_across_an_unrelated_conv():
+    """A backward right after its forward and one after an unrelated conv agree bitwise."""
     _be, coords, feats = make_input(n=2500, extent=18, cin=8, seed=14, dtype=torch.float32)
     det = NativeBackend(deterministic=True)
     w = rand_weight((3, 3, 3), 8, 8, dtype=torch.float32)
@@ -331,7 +326,8 @@ def test_padded_low_precision_layout_equals_the_plain_one(monkeypatch, kernel, s
     padded = run()
     km = be.kernel_map(be.sparse_tensor(coords, feats), (3, 3, 3), (1, 1, 1), (0, 0, 0), False)[0]
     lay = conv.layout(km, feats.bfloat16())
-    assert lay.pad_rows is not None and lay.rows == sum(conv.bucket_rows(c) for _, _, c in km.segments)
+    assert lay.rows == sum(conv.bucket_rows(c) for _, _, c in km.segments)
+    assert lay.counts == tuple(c for _, _, c in km.segments) and lay.widest == max(c for _, _, c in lay.segments)
     assert all(c == conv.bucket_rows(c0) for (_, _, c), (_, _, c0) in zip(lay.segments, km.segments, strict=True))
     monkeypatch.setattr(conv, "needs_padding", lambda like: False)
     plain = run()

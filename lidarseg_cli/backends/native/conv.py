@@ -2,14 +2,16 @@
 
 Forward: ``Y = X[centre-identity] @ W_c + scatter_out(Σ_k X[in_k] @ W_k)``.
 Backward: ``dX = dY @ W_cᵀ + scatter_in(Σ_k dY[out_k] @ W_kᵀ)``, ``dW_k = X[in_k]ᵀ @ dY[out_k]``.
-All pairs of a map are gathered in one ``index_select`` into a reused workspace, multiplied offset
-by offset into a second workspace with ``torch.mm(..., out=...)`` and scattered in one call; the
-workspaces persist across calls so large buffers are not page-faulted in again for every layer
-(SPEC §8). On CPU with numba installed the scatter sums each output row through the map's CSR
-index, sorted once per map (:mod:`~lidarseg_cli.backends.native.scatter_numba`), otherwise it is
-one ``index_add_``, which sorts its index on every call. In deterministic mode without numba the
-scatter runs segment by segment: indices are unique within a segment, so no two writes to a row
-ever race, on CPU or CUDA.
+Offset by offset, the pairs are gathered into a small reused buffer and multiplied from there
+while it is still in cache; the products go into a map-sized workspace, which one call scatters.
+Gathering the whole map into one map-sized buffer first was measured slower: the gather then
+writes, and every GEMM reads, tens of megabytes that no cache holds (one 3³ forward on 92k
+voxels at 64 / 96 channels: 37 / 80 ms against 27 / 58 ms). The workspaces persist across calls
+so large buffers are not page-faulted in again for every layer (SPEC §8). On CPU with numba
+installed the scatter sums each output row through the map's CSR index, sorted once per map
+(:mod:`~lidarseg_cli.backends.native.scatter_numba`), otherwise it is one ``index_add_``, which
+sorts its index on every call. In deterministic mode without numba the scatter runs segment by
+segment: indices are unique within a segment, so no two writes to a row ever race, on CPU or CUDA.
 """
 
 from __future__ import annotations
@@ -26,20 +28,18 @@ from lidarseg_cli.backends.native.kernel_map import KernelMap
 class Workspace:
     """Grow-only scratch buffers keyed by (slot, dtype, device); views are handed out, never kept.
 
-    The forward and the backward share the slots ``"in"`` (``C_in`` wide) and ``"out"`` (``C_out``
-    wide), so one model needs two buffers per dtype whatever its depth, and their pages stay
-    mapped. ``tag``/``holds`` let the backward skip re-gathering the inputs the forward left in
-    ``"in"`` when no other convolution ran in between (e.g. the last layer of a network).
+    Slots: ``"in"`` and ``"out"`` hold a whole map's products (``C_in`` / ``C_out`` wide: the
+    backward's ``dX`` terms, the forward's ``Y`` terms), ``"seg_in"`` and ``"seg_out"`` one
+    offset's gathered rows. One model needs four buffers per dtype whatever its depth, and their
+    pages stay mapped.
     """
 
     def __init__(self) -> None:
         self._buffers: dict[tuple[str, torch.dtype, torch.device], torch.Tensor] = {}
-        self._tags: dict[tuple[str, torch.dtype, torch.device], tuple[Any, ...]] = {}
 
     def get(self, slot: str, rows: int, cols: int, like: torch.Tensor) -> torch.Tensor:
         need = rows * cols
         key = (slot, like.dtype, like.device)
-        self._tags.pop(key, None)  # whoever asks for a slot overwrites it
         buf = self._buffers.get(key)
         if buf is None or buf.numel() < need:
             # A normal tensor even under inference_mode: an inference tensor could not be written
@@ -49,26 +49,9 @@ class Workspace:
             self._buffers[key] = buf
         return buf[:need].view(rows, cols)
 
-    def tag(self, slot: str, like: torch.Tensor, km: KernelMap, src: torch.Tensor) -> None:
-        """Record that slot ``slot`` holds ``src[km.in_idx]`` (strong references: no id reuse)."""
-        self._tags[(slot, like.dtype, like.device)] = (km, src, src.data_ptr(), src._version, src.shape)
-
-    def holds(self, slot: str, like: torch.Tensor, km: KernelMap, src: torch.Tensor) -> bool:
-        """Whether slot ``slot`` still holds ``src[km.in_idx]`` exactly as tagged."""
-        t = self._tags.get((slot, like.dtype, like.device))
-        return (
-            t is not None
-            and t[0] is km
-            and t[2] == src.data_ptr()
-            and t[3] == src._version
-            and t[4] == src.shape
-            and t[1].dtype == src.dtype
-        )
-
     def clear(self) -> None:
         """Free every buffer (e.g. after a benchmark or before a memory-heavy phase)."""
         self._buffers.clear()
-        self._tags.clear()
 
     @property
     def nbytes(self) -> int:
@@ -91,17 +74,25 @@ class Layout:
     shapes repeat across layers, levels and scans: oneDNN JIT-compiles a bfloat16/float16 kernel
     per shape (~0.6 ms each, measured) and keeps only 1,024 in its cache, which one training step
     with exact counts overflows. Padding rows gather an arbitrary valid row and are zeroed right
-    after every gather (``pad_rows``), so they contribute exact zeros to every product and scatter.
+    after every gather (the rows of a segment past its ``counts`` entry), so they contribute exact
+    zeros to every product and scatter.
     """
 
     in_idx: torch.Tensor
     out_idx: torch.Tensor
     segments: tuple[tuple[int, int, int], ...]
+    """``(offset, first row, rows)`` per segment, padding included."""
+    counts: tuple[int, ...]
+    """The map's own pairs per segment: the first ``counts[s]`` rows of segment ``s``; the rest is padding."""
     rows: int
     n_in: int
     n_out: int
-    pad_rows: torch.Tensor | None = None
     _csr: dict[str, scatter_numba.Csr] = field(default_factory=dict, compare=False, repr=False)
+
+    @property
+    def widest(self) -> int:
+        """Rows of the largest segment: the size of a one-segment gather buffer."""
+        return max((size for _, _, size in self.segments), default=0)
 
     def csr(self, side: Side) -> scatter_numba.Csr:
         """The CSR index of the scatter onto the ``side`` sites, built on first use (one sort per map)."""
@@ -138,18 +129,17 @@ def layout(km: KernelMap, like: torch.Tensor) -> Layout:
         return cached  # type: ignore[no-any-return]
     pairs = int(km.in_idx.numel())
     if not padded:
-        lay = Layout(km.in_idx, km.out_idx, km.segments, pairs, km.n_in, km.n_out)
+        counts = tuple(count for _, _, count in km.segments)
+        lay = Layout(km.in_idx, km.out_idx, km.segments, counts, pairs, km.n_in, km.n_out)
     else:
         device = km.in_idx.device
-        segments, shifts, counts, pad_starts, pad_counts = [], [], [], [], []
+        segments, shifts, counts = [], [], []
         row = 0
         for k, start, count in km.segments:
             size = bucket_rows(count)
             segments.append((k, row, size))
             shifts.append(row - start)
             counts.append(count)
-            pad_starts.append(row + count)
-            pad_counts.append(size - count)
             row += size
         total = row
         new_pos = torch.arange(pairs, device=device)
@@ -162,20 +152,20 @@ def layout(km: KernelMap, like: torch.Tensor) -> Layout:
         out_idx = torch.arange(total, device=device) % max(km.n_out, 1)
         in_idx[new_pos] = km.in_idx
         out_idx[new_pos] = km.out_idx
-        n_pad = total - pairs
-        lengths = torch.tensor(pad_counts, device=device)
-        first = torch.repeat_interleave(torch.tensor(pad_starts, device=device), lengths, output_size=n_pad)
-        before = torch.repeat_interleave(torch.cumsum(lengths, 0) - lengths, lengths, output_size=n_pad)
-        pad_rows = first + torch.arange(n_pad, device=device) - before
-        lay = Layout(in_idx, out_idx, tuple(segments), total, km.n_in, km.n_out, pad_rows)
+        lay = Layout(in_idx, out_idx, tuple(segments), tuple(counts), total, km.n_in, km.n_out)
     km.derived[("layout", padded)] = lay
     return lay
 
 
-def _gather(src: torch.Tensor, index: torch.Tensor, out: torch.Tensor, lay: Layout) -> None:
-    torch.index_select(src, 0, index, out=out)
-    if lay.pad_rows is not None:
-        out.index_fill_(0, lay.pad_rows, 0)
+def _gather(src: torch.Tensor, index: torch.Tensor, lay: Layout, segment: int, buf: torch.Tensor) -> torch.Tensor:
+    """``src[index]`` for the rows of segment ``segment``, written to the head of ``buf``; padding rows zeroed."""
+    _, start, size = lay.segments[segment]
+    rows = buf[:size]
+    torch.index_select(src, 0, index[start : start + size], out=rows)
+    count = lay.counts[segment]
+    if count < size:
+        rows[count:].zero_()
+    return rows
 
 
 def _scatter(out: torch.Tensor, side: Side, src: torch.Tensor, lay: Layout, deterministic: bool) -> None:
@@ -200,22 +190,19 @@ def conv_forward(feats: torch.Tensor, weight: torch.Tensor, km: KernelMap, deter
     """``Y [n_out, C_out]`` of the map ``km`` with canonical weight ``[K, C_in, C_out]`` (no autograd).
 
     The centre (identity) offset initialises the output with one dense GEMM (no memset, no
-    gather/scatter); the other offsets are gathered once, multiplied segment by segment into a
-    reused workspace and scattered with one ``index_add_``.
+    gather/scatter); every other offset's rows are gathered into a one-segment buffer and
+    multiplied into the map-sized ``"out"`` workspace, which is scattered in one call.
     """
     cin, cout = int(weight.shape[1]), int(weight.shape[2])
     centre = km.centre
     out = torch.mm(feats, weight[centre]) if centre is not None else feats.new_zeros(km.n_out, cout)
     if int(km.in_idx.numel()):
         lay = layout(km, feats)
-        gathered = WORKSPACE.get("in", lay.rows, cin, feats)
-        _gather(feats, lay.in_idx, gathered, lay)
+        buf = WORKSPACE.get("seg_in", lay.widest, cin, feats)
         prod = WORKSPACE.get("out", lay.rows, cout, feats)
-        for k, start, count in lay.segments:
-            torch.mm(gathered[start : start + count], weight[k], out=prod[start : start + count])
+        for s, (k, start, size) in enumerate(lay.segments):
+            torch.mm(_gather(feats, lay.in_idx, lay, s, buf), weight[k], out=prod[start : start + size])
         _scatter(out, "out", prod, lay, deterministic)
-        if not feats.is_inference():  # inference tensors have no version counter, and no backward follows
-            WORKSPACE.tag("in", feats, km, feats)
     return out
 
 
@@ -230,10 +217,9 @@ def conv_backward(
 ) -> tuple[torch.Tensor | None, torch.Tensor | None]:
     """Gradients ``(dX, dW)`` of :func:`conv_forward`; skipped ones are ``None``.
 
-    ``dY`` is gathered once (``"out"`` slot) and serves both ``dW_k = X[in_k]ᵀ·dY[out_k]`` and
-    ``dX[in_k] += dY[out_k]·W_kᵀ``; the gathered inputs (``"in"`` slot, reused from the forward
-    when still there) are overwritten segment by segment with the ``dX`` products once their
-    ``dW`` is done, then scattered with one ``index_add_``.
+    Offset by offset, ``dY[out_k]`` (and ``X[in_k]`` when ``dW`` is needed) are gathered into
+    one-segment buffers that serve both ``dW_k = X[in_k]ᵀ·dY[out_k]`` and the ``dX`` terms
+    ``dY[out_k]·W_kᵀ``; those go into the map-sized ``"in"`` workspace, scattered in one call.
     """
     cin, cout = int(weight.shape[1]), int(weight.shape[2])
     grad = grad.contiguous()
@@ -252,25 +238,17 @@ def conv_backward(
                 dw[k].zero_()
     if int(km.in_idx.numel()) and (need_x or need_w):
         lay = layout(km, grad)
-        g_in = None
-        if need_w:
-            reuse = WORKSPACE.holds("in", feats, km, feats)
-            if reuse:  # the forward's gather is still in the slot: take it without re-gathering
-                g_in = WORKSPACE.get("in", lay.rows, cin, feats)
-        g_out = WORKSPACE.get("out", lay.rows, cout, grad)
-        _gather(grad, lay.out_idx, g_out, lay)
-        if g_in is None:
-            g_in = WORKSPACE.get("in", lay.rows, cin, grad)
-            if need_w:
-                _gather(feats, lay.in_idx, g_in, lay)
-        for k, start, count in lay.segments:
-            rows = slice(start, start + count)
-            if dw is not None:
-                torch.mm(g_in[rows].t(), g_out[rows], out=dw[k])
-            if need_x:  # overwrite the gathered inputs of this segment, no longer needed
-                torch.mm(g_out[rows], weight[k].t(), out=g_in[rows])
-        if dx is not None:
-            _scatter(dx, "in", g_in, lay, deterministic)
+        buf_out = WORKSPACE.get("seg_out", lay.widest, cout, grad)
+        buf_in = WORKSPACE.get("seg_in", lay.widest, cin, grad) if dw is not None else None
+        prod = WORKSPACE.get("in", lay.rows, cin, grad) if dx is not None else None
+        for s, (k, start, size) in enumerate(lay.segments):
+            g_out = _gather(grad, lay.out_idx, lay, s, buf_out)
+            if dw is not None and buf_in is not None:
+                torch.mm(_gather(feats, lay.in_idx, lay, s, buf_in).t(), g_out, out=dw[k])
+            if prod is not None:
+                torch.mm(g_out, weight[k].t(), out=prod[start : start + size])
+        if dx is not None and prod is not None:
+            _scatter(dx, "in", prod, lay, deterministic)
     return dx, dw
 
 
