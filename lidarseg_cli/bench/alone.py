@@ -43,6 +43,7 @@ from lidarseg_cli.bench.models import (
     summarize_times,
 )
 from lidarseg_cli.bench.ops import cpu_model, matmul_ceiling, sync_of
+from lidarseg_cli.engine import allocator
 from lidarseg_cli.engine.optim import adamw
 from lidarseg_cli.models.api import capabilities_of
 from lidarseg_cli.plugins import PluginRegistry
@@ -66,11 +67,13 @@ def run(
     lr: float = 1e-3,
     logits: Path | None = None,
     progress: Callable[[str], None] | None = None,
+    allocator_policy: str | None = None,
 ) -> dict[str, Any]:
     """The measurement as a JSON-serialisable dict (schema ``lidarseg.bench-alone/1``).
 
     ``logits``: where to save the float32 logits of the first inference (``torch.save``), before
-    any training step changed the weights.
+    any training step changed the weights. ``allocator_policy``: what
+    :func:`~lidarseg_cli.engine.allocator.keep_freed_memory` returned in this process (recorded; ``None``: not known here).
     """
     say = progress or (lambda _msg: None)
     torch.set_num_threads(threads)
@@ -147,6 +150,7 @@ def run(
         "warmup": warmup,
         "cpu": cpu_model(),
         "torch": torch.__version__,
+        "allocator": allocator_policy,
         "gemm_flops": flops,
         "matmul_ceiling_gflops": {"before": ceilings[0], "after": ceilings[1], "used": max(ceilings)},
         **result,
@@ -161,6 +165,7 @@ def _progress_to_stderr(msg: str) -> None:
 
 
 def main(argv: list[str] | None = None) -> None:
+    policy = allocator.keep_freed_memory()  # what a training run does (``lidarseg`` applies it at start)
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--backend", default="native")
     parser.add_argument("--amp", action="store_true", help="autocast (bfloat16 on CPU, float16 on CUDA)")
@@ -189,6 +194,7 @@ def main(argv: list[str] | None = None) -> None:
         lr=args.lr,
         logits=args.logits,
         progress=_progress_to_stderr if args.progress else None,
+        allocator_policy=policy,
     )
     text = json.dumps(doc) + "\n"
     if args.out is not None:

@@ -12,6 +12,7 @@ import typer
 from lidarseg_cli import __version__
 from lidarseg_cli.cli import augment, bench, evaluate, export, infer, plugins_cmd, prepare, presets_cmd, profile, train
 from lidarseg_cli.cli.commands import RootGroup
+from lidarseg_cli.engine import allocator
 from lidarseg_cli.errors import ExitCode, LidarsegError
 
 EXIT_CODES_HELP = (
@@ -113,5 +114,10 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def run() -> None:
-    """Console-script entry point."""
+    """Console-script entry point (also ``python -m lidarseg_cli``, which every training rank runs).
+
+    Freed memory stays in the process (:mod:`lidarseg_cli.engine.allocator`) before anything else
+    allocates: a model step then does not page-fault its large tensors in again.
+    """
+    allocator.keep_freed_memory()
     sys.exit(main())

@@ -20,6 +20,7 @@ def test_alone_reports_times_faults_and_the_floor(amp: bool) -> None:
     assert doc["schema"] == "lidarseg.bench-alone/1" and doc["backend"] == "native"
     assert doc["precision"] == ("amp-bfloat16" if amp else "float32")
     assert doc["model"]["parameters"] == 5_435_235 and doc["scan"]["points"] == 124_668
+    assert doc["allocator"] == "keep-freed"  # what a training run has (lidarseg's entry point sets it)
     for kind in ("train", "infer"):
         stats = doc[kind]
         assert stats["runs"] == 2 and 0 < stats["min_s"] <= stats["median_s"] <= stats["max_s"]
