@@ -73,7 +73,8 @@ def run(
 
     ``logits``: where to save the float32 logits of the first inference (``torch.save``), before
     any training step changed the weights. ``allocator_policy``: what
-    :func:`~lidarseg_cli.engine.allocator.keep_freed_memory` returned in this process (recorded; ``None``: not known here).
+    :func:`~lidarseg_cli.engine.allocator.keep_freed_memory` returned in this process, recorded
+    (``None``: not known here).
     """
     say = progress or (lambda _msg: None)
     torch.set_num_threads(threads)

@@ -528,6 +528,7 @@ def _run_isolated(
                 row["parity"] = _parity(logits, native_logits)
             row["train"], row["infer"], row["memory"] = doc["train"], doc["infer"], doc["memory"]
             row["matmul_ceiling_gflops"] = doc["matmul_ceiling_gflops"]
+            row["allocator"] = doc["allocator"]  # engine.allocator's policy in that process
             dtype_name = doc["precision"].removeprefix("amp-")
             ceilings.setdefault(dtype_name, []).extend(
                 [doc["matmul_ceiling_gflops"]["before"], doc["matmul_ceiling_gflops"]["after"]]

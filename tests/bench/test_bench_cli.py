@@ -100,6 +100,7 @@ def test_bench_backend_runs_each_backend_and_precision_in_its_own_process(tiny_s
     for row in (native, bf16):
         assert row["train"]["runs"] == 2 and row["infer"]["runs"] == 2
         assert row["train"]["kernel_s_median"] >= 0 and row["memory"]["train"]["peak_mb"] > 50
+        assert row["allocator"] == "keep-freed"  # the child's policy, as a training run has it
         own = row["matmul_ceiling_gflops"]  # each process measured its own ceiling ...
         used = doc["matmul_ceiling_gflops"][row["precision"].removeprefix("amp-")]["used"]
         assert 0 < max(own["before"], own["after"]) <= used  # ... and the floor uses the run's highest
