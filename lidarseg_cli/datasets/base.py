@@ -25,6 +25,7 @@ from pydantic import BaseModel, ConfigDict, ValidationError
 from lidarseg_cli.config.schema import DatasetConfig
 from lidarseg_cli.config.validation import first_error
 from lidarseg_cli.errors import ConfigError, DataError
+from lidarseg_cli.io.atomic import write_bytes_atomic
 
 IGNORE_INDEX = 255
 """Train id of unlabelled/ignored points: the one definition (torch-free), re-exported by ``data.batch``
@@ -308,16 +309,9 @@ def decode_kitti_scan(ref: ScanRef, pbytes: bytes, lbytes: bytes | None, *, allo
 
 def write_kitti_scan(points: np.ndarray, raw: np.ndarray | None, bin_path: Path, label_path: Path | None) -> None:
     """Write one scan in the SemanticKITTI layout (atomically: temp file + rename)."""
-    _atomic_write(bin_path, np.ascontiguousarray(points, dtype=np.float32).tobytes())
+    write_bytes_atomic(bin_path, np.ascontiguousarray(points, dtype=np.float32).tobytes())
     if raw is not None and label_path is not None:
-        _atomic_write(label_path, np.ascontiguousarray(raw, dtype=np.uint32).tobytes())
-
-
-def _atomic_write(path: Path, data: bytes) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    tmp.write_bytes(data)
-    os.replace(tmp, path)
+        write_bytes_atomic(label_path, np.ascontiguousarray(raw, dtype=np.uint32).tobytes())
 
 
 def make_item(

@@ -46,6 +46,7 @@ from filelock import FileLock, Timeout
 from lidarseg_cli import __version__
 from lidarseg_cli.datasets.base import CachedDataset, DatasetInfo, Scan, ScanRef, make_item
 from lidarseg_cli.errors import DataError, LidarsegError
+from lidarseg_cli.io.atomic import replacing
 
 SCHEMA_VERSION = 2
 """Version of the cache layout; a file with another version is rebuilt by ``prepare``.
@@ -298,9 +299,8 @@ def _shard_scan(ref: ScanRef, parts: Path) -> dict[str, Any]:
         buf = io.BytesIO()
         np.savez(buf, **arrays)
         target = parts / _shard_name(ref.scan_id)
-        tmp = parts / f".{target.name}.tmp{os.getpid()}"
-        tmp.write_bytes(buf.getbuffer())
-        os.replace(tmp, target)
+        with replacing(target) as tmp:
+            tmp.write_bytes(buf.getbuffer())
         return meta
     except LidarsegError as exc:
         return {"error": exc.message, "hint": exc.hint, "scan_id": ref.scan_id}
@@ -375,55 +375,49 @@ def write_cache(
     offsets = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
     total = int(offsets[-1])
     labelled = bool(metas[0]["labelled"])
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    try:
-        with h5py.File(tmp, "w") as f:
+    with replacing(path) as tmp, h5py.File(tmp, "w") as f:
 
-            def create(name: str, shape: tuple[int, ...], dtype: Any) -> h5py.Dataset:
-                rows, filters = _layout(compression, total, chunk_rows)
-                chunks = None if rows is None else (rows, *shape[1:])
-                return f.create_dataset(name, shape=shape, dtype=dtype, chunks=chunks, **filters)
+        def create(name: str, shape: tuple[int, ...], dtype: Any) -> h5py.Dataset:
+            rows, filters = _layout(compression, total, chunk_rows)
+            chunks = None if rows is None else (rows, *shape[1:])
+            return f.create_dataset(name, shape=shape, dtype=dtype, chunks=chunks, **filters)
 
-            dpoints = create("points", (total, 4), np.float32)
-            dlabels = create("labels", (total,), np.uint8) if labelled else None
-            draw = create("raw_labels", (total,), np.uint32) if labelled else None
-            sums = np.zeros((len(metas), 3 if labelled else 1, 2), dtype=np.uint64)
-            for i, m in enumerate(metas):
-                s, e = int(offsets[i]), int(offsets[i + 1])
-                with np.load(parts / _shard_name(m["scan_id"])) as z:
-                    points = z["points"].astype(np.float32, copy=False)  # checksums are of the stored bytes
-                    dpoints[s:e] = points
-                    sums[i, 0] = _checksum(points)
-                    if dlabels is not None and draw is not None:
-                        labels, raw = z["labels"].astype(np.uint8), z["raw"].astype(np.uint32, copy=False)
-                        dlabels[s:e] = labels
-                        draw[s:e] = raw
-                        sums[i, 1], sums[i, 2] = _checksum(labels), _checksum(raw)
-            f["checksums"] = sums
-            f["offsets"] = offsets
-            f["counts"] = counts
-            strings = h5py.string_dtype()
-            f.create_dataset("scan_ids", data=np.array([m["scan_id"] for m in metas], dtype=object), dtype=strings)
-            f.create_dataset("paths", data=np.array([m["path"] for m in metas], dtype=object), dtype=strings)
-            f["digests"] = np.array([m["digest"].encode() for m in metas], dtype="S32")
-            f["stat"] = np.array([m["stat"] for m in metas], dtype=np.int64)
-            for k, v in {
-                **attrs,
-                "format": FORMAT,
-                "schema_version": SCHEMA_VERSION,
-                "labelled": labelled,
-                "toolbox_version": __version__,
-                "scans": len(metas),
-                "points": total,
-                "compression": compression,
-                "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
-            }.items():
-                f.attrs[k] = v
-            f.attrs["index_digest"] = _index_digest(f)
-        os.replace(tmp, path)
-    finally:
-        with contextlib.suppress(FileNotFoundError):
-            tmp.unlink()
+        dpoints = create("points", (total, 4), np.float32)
+        dlabels = create("labels", (total,), np.uint8) if labelled else None
+        draw = create("raw_labels", (total,), np.uint32) if labelled else None
+        sums = np.zeros((len(metas), 3 if labelled else 1, 2), dtype=np.uint64)
+        for i, m in enumerate(metas):
+            s, e = int(offsets[i]), int(offsets[i + 1])
+            with np.load(parts / _shard_name(m["scan_id"])) as z:
+                points = z["points"].astype(np.float32, copy=False)  # checksums are of the stored bytes
+                dpoints[s:e] = points
+                sums[i, 0] = _checksum(points)
+                if dlabels is not None and draw is not None:
+                    labels, raw = z["labels"].astype(np.uint8), z["raw"].astype(np.uint32, copy=False)
+                    dlabels[s:e] = labels
+                    draw[s:e] = raw
+                    sums[i, 1], sums[i, 2] = _checksum(labels), _checksum(raw)
+        f["checksums"] = sums
+        f["offsets"] = offsets
+        f["counts"] = counts
+        strings = h5py.string_dtype()
+        f.create_dataset("scan_ids", data=np.array([m["scan_id"] for m in metas], dtype=object), dtype=strings)
+        f.create_dataset("paths", data=np.array([m["path"] for m in metas], dtype=object), dtype=strings)
+        f["digests"] = np.array([m["digest"].encode() for m in metas], dtype="S32")
+        f["stat"] = np.array([m["stat"] for m in metas], dtype=np.int64)
+        for k, v in {
+            **attrs,
+            "format": FORMAT,
+            "schema_version": SCHEMA_VERSION,
+            "labelled": labelled,
+            "toolbox_version": __version__,
+            "scans": len(metas),
+            "points": total,
+            "compression": compression,
+            "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+        }.items():
+            f.attrs[k] = v
+        f.attrs["index_digest"] = _index_digest(f)
 
 
 ProgressFactory = Callable[[str, int], Any]

@@ -18,6 +18,7 @@ import numpy as np
 
 from lidarseg_cli.datasets.nuscenes import CLASS_NAMES
 from lidarseg_cli.errors import DataError, UsageError
+from lidarseg_cli.io.atomic import write_bytes_atomic
 
 EVAL_SETS: tuple[str, ...] = ("train", "val", "test", "mini_train", "mini_val")
 META_KEYS: tuple[str, ...] = ("use_camera", "use_lidar", "use_radar", "use_map", "use_external")
@@ -64,13 +65,6 @@ def to_submission_ids(train_ids: np.ndarray, token: str = "?") -> np.ndarray:
             hint="a submission needs a real class for every point; take the argmax over the 16 classes",
         )
     return (arr.astype(np.int64) + 1).astype(np.uint8)
-
-
-def _atomic_write(path: Path, data: bytes) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    tmp.write_bytes(data)
-    os.replace(tmp, path)
 
 
 class NuScenesSubmissionWriter:
@@ -121,7 +115,7 @@ class NuScenesSubmissionWriter:
         self.check(token, pred)
         ids = to_submission_ids(pred, token)
         path = self.bins / f"{token}_lidarseg.bin"
-        _atomic_write(path, ids.tobytes())
+        write_bytes_atomic(path, ids.tobytes())
         self.written.add(token)
         return path
 
@@ -136,7 +130,9 @@ class NuScenesSubmissionWriter:
                     hint="predict every key-frame LIDAR_TOP scan of the eval set",
                 )
         self.bins.mkdir(parents=True, exist_ok=True)
-        _atomic_write(self.out / self.eval_set / "submission.json", json.dumps({"meta": self.meta}, indent=2).encode())
+        write_bytes_atomic(
+            self.out / self.eval_set / "submission.json", json.dumps({"meta": self.meta}, indent=2).encode()
+        )
         return self.out
 
 

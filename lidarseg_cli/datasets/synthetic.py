@@ -36,6 +36,7 @@ from lidarseg_cli.datasets.base import (
 from lidarseg_cli.datasets.semantickitti import INFO as KITTI_INFO
 from lidarseg_cli.datasets.semantickitti import SemanticKittiOptions, check_root, list_kitti_scans
 from lidarseg_cli.datasets.spec import DatasetSpec
+from lidarseg_cli.io.atomic import replacing
 
 GENERATOR_VERSION = 1
 """Bumped whenever the generated scans change; a data set made by another version is regenerated."""
@@ -559,9 +560,8 @@ def ensure_synthetic(cfg: Any, *, workers: int = 1, progress: Callable[[str, int
     finally:
         if bar:
             bar.close()
-    tmp = manifest_path.with_name(f".synthetic.json.tmp{os.getpid()}")
-    tmp.write_text(json.dumps(want, indent=2))
-    os.replace(tmp, manifest_path)
+    with replacing(manifest_path) as tmp:
+        tmp.write_text(json.dumps(want, indent=2))
     return root
 
 

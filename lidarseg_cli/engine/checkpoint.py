@@ -16,7 +16,9 @@ downloaded from anywhere cannot run code; hence everything inside is tensors, nu
 lists, tuples and dicts (NumPy RNG state is stored as a tensor).
 
 Writes go to a temporary file in the target directory, are fsynced, then ``os.replace``-d over the
-target (and the directory is fsynced), so a reader sees either the old or the new file, never a mix.
+target (and the directory is fsynced), so a reader sees either the old or the new file, never a mix;
+a failed write removes the temporary file and leaves the old target as it was
+(:func:`lidarseg_cli.io.atomic.replacing` with ``durable=True``).
 """
 
 from __future__ import annotations
@@ -26,10 +28,8 @@ import io
 import os
 import pickle
 import random
-import secrets
 import shutil
 import struct
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -41,6 +41,7 @@ from lidarseg_cli import __version__
 from lidarseg_cli.backends.base import WEIGHT_LAYOUT
 from lidarseg_cli.engine.parts import LabelSpace
 from lidarseg_cli.errors import DataError
+from lidarseg_cli.io.atomic import replacing
 
 FORMAT = "lidarseg.checkpoint/1"
 """Value of the ``format`` key of every checkpoint this module writes."""
@@ -49,17 +50,9 @@ MAGIC = b"LSEGCKP1"
 TRAILER = struct.Struct("<8sQ32s")
 
 
-def _fsync_dir(directory: Path) -> None:
-    try:
-        fd = os.open(directory, os.O_RDONLY)
-    except OSError:  # e.g. Windows: directories cannot be opened
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
+def _private(path: str, flags: int) -> int:
+    """``open`` opener: a new checkpoint is readable by its owner only (as ``tempfile.mkstemp`` made it)."""
+    return os.open(path, flags, 0o600)
 
 
 def save_checkpoint(payload: dict[str, Any], path: Path | str) -> str:
@@ -70,18 +63,9 @@ def save_checkpoint(payload: dict[str, Any], path: Path | str) -> str:
     torch.save({"format": FORMAT, **payload}, buffer)
     data = buffer.getvalue()
     trailer = TRAILER.pack(MAGIC, len(data), hashlib.sha256(data).digest())
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.write(trailer)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    _fsync_dir(path.parent)
+    with replacing(path, durable=True) as tmp, open(tmp, "wb", opener=_private) as f:
+        f.write(data)
+        f.write(trailer)
     return hashlib.sha256(data + trailer).hexdigest()
 
 
@@ -93,19 +77,11 @@ def duplicate_checkpoint(src: Path | str, dst: Path | str) -> None:
     otherwise a copy; either way through a temporary name ``os.replace``-d over ``dst``.
     """
     src, dst = Path(src), Path(dst)
-    tmp = dst.parent / f".{dst.name}.{os.getpid()}.{secrets.token_hex(4)}.tmp"
-    try:
+    with replacing(dst, durable=True) as tmp:
         try:
             os.link(src, tmp)
         except OSError:  # no hard links here (e.g. FAT, some network filesystems): copy the bytes
             shutil.copyfile(src, tmp)
-            with open(tmp, "rb+") as f:
-                os.fsync(f.fileno())
-        os.replace(tmp, dst)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-    _fsync_dir(dst.parent)
 
 
 def file_sha256(path: Path | str) -> str:

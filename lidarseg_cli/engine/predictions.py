@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import io
 import json
-import os
 import zipfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -12,6 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from lidarseg_cli.errors import DataError, UsageError
+from lidarseg_cli.io.atomic import replacing, write_bytes_atomic
 from lidarseg_cli.io.pointclouds import FORMATS as POINTCLOUD_FORMATS
 from lidarseg_cli.io.pointclouds import labels_path
 
@@ -195,7 +195,7 @@ def record_outputs(targets: list[Path]) -> None:
     for folder, names in by_folder.items():
         folder.mkdir(parents=True, exist_ok=True)
         files = sorted(_written_here(folder) | names)
-        write_atomic(folder / PREDICTIONS_MANIFEST, json.dumps({"files": files}, indent=0).encode())
+        write_bytes_atomic(folder / PREDICTIONS_MANIFEST, json.dumps({"files": files}, indent=0).encode())
 
 
 def finite_rows(points: np.ndarray) -> np.ndarray | None:
@@ -229,12 +229,8 @@ def to_raw_labels(pred: np.ndarray, train_to_raw: tuple[int, ...]) -> np.ndarray
     return raw
 
 
-def write_atomic(path: Path, data: bytes) -> None:
-    """Write ``data`` to ``path`` through a temporary file and a rename."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    tmp.write_bytes(data)
-    os.replace(tmp, path)
+write_atomic = write_bytes_atomic
+"""The name :mod:`lidarseg_cli.engine.inference` imports; see :func:`lidarseg_cli.io.atomic.write_bytes_atomic`."""
 
 
 def write_submission(out: Path, files: list[tuple[str, str, Path]]) -> Path:
@@ -243,16 +239,14 @@ def write_submission(out: Path, files: list[tuple[str, str, Path]]) -> Path:
     ``files`` are ``(sequence, frame, label_path)``.
     """
     target = out / "submission.zip"
-    tmp = target.with_name(f".submission.zip.tmp{os.getpid()}")
     sequences = sorted({seq for seq, _, _ in files})
-    with zipfile.ZipFile(tmp, "w", compression=zipfile.ZIP_DEFLATED) as zf:
+    with replacing(target) as tmp, zipfile.ZipFile(tmp, "w", compression=zipfile.ZIP_DEFLATED) as zf:
         zf.writestr(zipfile.ZipInfo("sequences/"), b"")
         for seq in sequences:
             zf.writestr(zipfile.ZipInfo(f"sequences/{seq}/"), b"")
             zf.writestr(zipfile.ZipInfo(f"sequences/{seq}/predictions/"), b"")
             for _, frame, path in sorted(f for f in files if f[0] == seq):
                 zf.write(path, f"sequences/{seq}/predictions/{frame}.label")
-    os.replace(tmp, target)
     return target
 
 

@@ -31,6 +31,7 @@ from typing import Literal
 import numpy as np
 
 from lidarseg_cli.errors import DataError, UsageError
+from lidarseg_cli.io.atomic import replacing
 
 INTENSITY_ALIASES: tuple[str, ...] = ("intensity", "reflectance", "remission", "reflectivity", "intensities", "i")
 FORMATS: dict[str, str] = {
@@ -457,7 +458,6 @@ def write_labels(
         data = arr.astype(np.uint32).tobytes()
     else:
         raise UsageError(f"unknown label format {fmt!r}", hint="use npy or label")
-    tmp = target.with_name(f".{target.name}.tmp{os.getpid()}")
-    tmp.write_bytes(data)
-    os.replace(tmp, target)
+    with replacing(target) as tmp:
+        tmp.write_bytes(data)
     return target

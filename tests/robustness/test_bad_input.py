@@ -292,4 +292,4 @@ def test_full_disk_while_checkpointing_keeps_the_previous_checkpoint(one_scan: P
     assert proc.returncode == 4, proc.stderr[-2000:]
     assert "cannot write checkpoint" in one_error_line(proc.stderr) and "File too large" in proc.stderr
     assert (work / "last.pt").read_bytes() == before  # atomic: the old checkpoint is intact
-    assert not [p for p in work.iterdir() if p.name.endswith(".tmp")]
+    assert not [p for p in work.iterdir() if ".tmp" in p.name]  # no temporary file (.NAME.tmpPID) left
