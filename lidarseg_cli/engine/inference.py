@@ -400,13 +400,8 @@ def predict_files(
     Every output is recorded in its folder's manifest before anything is written. ``on_prediction(scan_id,
     points, train_ids)`` sees every scan's prediction (``-1`` for non-finite points), e.g. for a recording.
     """
-    from lidarseg_cli.engine.predictions import (
-        encode_labels,
-        record_outputs,
-        render_bev,
-        write_atomic,
-        write_submission,
-    )
+    from lidarseg_cli.engine.predictions import encode_labels, record_outputs, render_bev, write_submission
+    from lidarseg_cli.io.atomic import write_bytes_atomic
 
     labels = engine.restored.labels
     scans, targets, renders, submission_out = plan.scans, plan.targets, plan.renders, plan.submission_out
@@ -428,7 +423,7 @@ def predict_files(
             nonfinite_points += skipped
             nonfinite_scans += 1
         data = encode_labels(pred, fmt, labels.train_to_raw or (), labels.num_classes, labels.ignore_index)
-        write_atomic(target, data)
+        write_bytes_atomic(target, data)
         if fmt == "label" and scan.sequence is not None:
             label_files.append((scan.sequence, scan.frame, target))
         if renders:

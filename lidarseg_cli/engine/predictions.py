@@ -229,10 +229,6 @@ def to_raw_labels(pred: np.ndarray, train_to_raw: tuple[int, ...]) -> np.ndarray
     return raw
 
 
-write_atomic = write_bytes_atomic
-"""The name :mod:`lidarseg_cli.engine.inference` imports; see :func:`lidarseg_cli.io.atomic.write_bytes_atomic`."""
-
-
 def write_submission(out: Path, files: list[tuple[str, str, Path]]) -> Path:
     """``OUT/submission.zip`` with explicit directory entries (``validate_submission.py`` layout).
 
