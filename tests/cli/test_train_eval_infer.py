@@ -24,7 +24,10 @@ REPO = Path(__file__).resolve().parents[2]
 DATA = SEMANTICKITTI_ROOT
 SEQ = require_test_data(KITTI_SEQ)
 
-ITERATIONS = 24
+ITERATIONS = 16
+"""Steps of the shared training run: enough to clear both learning checks with margin (seed 1, measured on
+2 cores: last-6 / first-3 mean loss 0.42-0.43 against the 0.6 bound, val aAcc 0.58-0.65 against
+majority + 0.2 = 0.48, the same with 1-4 threads and with both cores busy; 24 steps gave 0.36 and 0.71)."""
 
 
 def data_overrides(iterations: int = ITERATIONS) -> list[str]:
