@@ -21,16 +21,9 @@ from lidarseg_cli.engine import checkpoint as ckpt
 ITERATIONS = 4
 
 
-TINY_NET = ["model.family=tinyvoxel", "model.variant=base", "model.options={}"]
-"""The example plugin's tiny sparse net instead of the preset's MinkUNet-18-W16: these runs check the launchers
-(rank-0 output, sampling, gradient averaging, the same weights from both), not the model, and the MinkUNet made
-each run write three 65 MB checkpoints."""
-
-
 def tiny_run(data: Path) -> list[str]:
     """``train`` arguments of a 4-step, 4-scan synthetic quickstart run (2 steps per epoch at 2 ranks)."""
     sets = [
-        *TINY_NET,
         f"dataset.root={json.dumps(str(data))}",
         "dataset.synthetic.train_scans=4",
         "dataset.synthetic.val_scans=2",
@@ -113,7 +106,8 @@ def threads_per_rank(
     # one step of the example plugin's tiny sparse net on coarse voxels: these runs only check the recorded thread
     # counts, so the run is kept cheap (an oversubscribed rank, as with OMP_NUM_THREADS above the cores per rank,
     # is slow on a 0.4 m grid, and the preset's MinkUNet writes two 65 MB checkpoints per run)
-    sets = ["train.iterations=1", "train.val_interval=1", "dataset.voxel_size=2.0"]  # tiny_run has TINY_NET
+    tiny_net = ["model.family=tinyvoxel", "model.variant=base", "model.options={}"]
+    sets = ["train.iterations=1", "train.val_interval=1", "dataset.voxel_size=2.0", *tiny_net]
     short = [a for s in sets for a in ("--set", s)]
     launcher = ["--nproc", str(nproc)] if nproc > 1 else []
     cmd = [sys.executable, "-m", "lidarseg_cli", *tiny_run(data), *short, *launcher, *extra, "-w", str(work)]
