@@ -27,7 +27,6 @@ from __future__ import annotations
 import collections
 import contextlib
 import copy
-import ctypes
 import json
 import platform
 import statistics
@@ -44,6 +43,7 @@ import numpy as np
 import torch
 
 from lidarseg_cli.bench.ops import cpu_model, matmul_ceiling, sync_of
+from lidarseg_cli.engine import allocator
 from lidarseg_cli.engine.optim import adamw
 from lidarseg_cli.models.api import capabilities_of
 from lidarseg_cli.models.losses import supervised_loss
@@ -64,11 +64,6 @@ def _status_kb(field_name: str) -> int | None:
     return None
 
 
-def _trim_heap() -> None:
-    with contextlib.suppress(OSError, AttributeError):
-        ctypes.CDLL("libc.so.6").malloc_trim(0)
-
-
 @contextlib.contextmanager
 def peak_memory(device: torch.device, out: dict[str, float | None]) -> Iterator[None]:
     """Measure the peak memory of the block into ``out`` (MiB): RSS on CPU, allocated on CUDA.
@@ -86,7 +81,7 @@ def peak_memory(device: torch.device, out: dict[str, float | None]) -> Iterator[
         out["before_mb"] = before / 2**20
         out["kind"] = "cuda_max_allocated"  # type: ignore[assignment]
         return
-    _trim_heap()
+    allocator.return_freed_memory()
     with contextlib.suppress(OSError), open("/proc/self/clear_refs", "w") as fh:
         fh.write("5")
     before = _status_kb("VmRSS")

@@ -56,6 +56,17 @@ def keep_freed_memory() -> Policy:
     return "keep-freed"
 
 
+def return_freed_memory() -> None:
+    """Hand the heap's free memory back to the OS now (``malloc_trim``), e.g. before measuring a peak RSS.
+
+    Works whatever the policy: the trim threshold only governs glibc's own trimming on ``free``.
+    A no-op where this is not glibc.
+    """
+    libc = _glibc()
+    if libc is not None:
+        libc.malloc_trim(0)
+
+
 def _glibc() -> ctypes.CDLL | None:
     """The process's C library if it is glibc (musl has a ``mallopt`` that ignores these), else ``None``."""
     if not sys.platform.startswith("linux") or platform.libc_ver()[0] != "glibc":
@@ -66,4 +77,6 @@ def _glibc() -> ctypes.CDLL | None:
         return None
     libc.mallopt.argtypes = [ctypes.c_int, ctypes.c_int]
     libc.mallopt.restype = ctypes.c_int
+    libc.malloc_trim.argtypes = [ctypes.c_size_t]
+    libc.malloc_trim.restype = ctypes.c_int
     return libc

@@ -13,8 +13,8 @@ pytestmark = pytest.mark.skipif(platform.libc_ver()[0] != "glibc", reason="the p
 
 PROBE = """
 import ctypes, resource, sys
-from lidarseg_cli.engine.allocator import keep_freed_memory
-policy = keep_freed_memory() if sys.argv[1] == "apply" else "untouched"
+from lidarseg_cli.engine.allocator import keep_freed_memory, return_freed_memory
+policy = keep_freed_memory() if sys.argv[1].startswith("apply") else "untouched"
 libc = ctypes.CDLL(None)
 libc.malloc.restype = ctypes.c_void_p
 libc.free.argtypes = [ctypes.c_void_p]
@@ -25,6 +25,8 @@ def touch_and_free():  # what a tensor's storage does (numpy would ask for huge 
 def faults():
     return resource.getrusage(resource.RUSAGE_SELF).ru_minflt
 touch_and_free()
+if sys.argv[1] == "apply-then-trim":
+    return_freed_memory()
 before = faults()
 touch_and_free()  # the same size again
 print(policy, faults() - before)
@@ -68,3 +70,9 @@ def test_the_executable_applies_it_before_running_the_command(monkeypatch: pytes
     with pytest.raises(SystemExit) as exit_info:
         app.run()
     assert exit_info.value.code == 0 and calls == ["applied", "main"]
+
+
+def test_returning_freed_memory_hands_it_back_whatever_the_policy() -> None:
+    """What ``bench-backend`` does before measuring a peak: the next large block is faulted in again."""
+    policy, faults = probe("apply-then-trim")
+    assert policy == "keep-freed" and faults > PAGES // 2
