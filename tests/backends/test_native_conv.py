@@ -327,7 +327,7 @@ def test_padded_low_precision_layout_equals_the_plain_one(monkeypatch, kernel, s
     km = be.kernel_map(be.sparse_tensor(coords, feats), (3, 3, 3), (1, 1, 1), (0, 0, 0), False)[0]
     lay = conv.layout(km, feats.bfloat16())
     assert lay.rows == sum(conv.bucket_rows(c) for _, _, c in km.segments)
-    assert lay.counts == tuple(c for _, _, c in km.segments) and lay.widest == max(c for _, _, c in lay.segments)
+    assert lay.counts == tuple(c for _, _, c in km.segments) and lay.widest == conv.bucket_rows(max(lay.counts))
     assert all(c == conv.bucket_rows(c0) for (_, _, c), (_, _, c0) in zip(lay.segments, km.segments, strict=True))
     monkeypatch.setattr(conv, "needs_padding", lambda like: False)
     plain = run()
